@@ -1,0 +1,102 @@
+"""Streaming: feed the steps of several environments as they happen, get each finished episode back.
+
+The per-step work is only copying ``x`` and ``r`` into each environment's growing arrays; the
+abstraction, keys, revision and memory update run once per finished episode, batched.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from necsa.core.necsa import Necsa, Revision
+
+__all__ = ["EpisodeStream", "FinishedEpisode"]
+
+
+@dataclass(frozen=True)
+class FinishedEpisode:
+    """An episode closed by :meth:`EpisodeStream.step` or :meth:`EpisodeStream.close`."""
+
+    env: int
+    revision: Revision
+
+    @property
+    def revised(self) -> np.ndarray:
+        return self.revision.revised
+
+
+class _Episode:
+    __slots__ = ("x", "r", "t")
+
+    def __init__(self, dim: int, capacity: int = 1024) -> None:
+        self.x = np.empty((capacity, dim))
+        self.r = np.empty(capacity)
+        self.t = 0
+
+    def append(self, x: np.ndarray, r: float) -> None:
+        if self.t == self.r.shape[0]:
+            self.x = np.concatenate([self.x, np.empty_like(self.x)])
+            self.r = np.concatenate([self.r, np.empty_like(self.r)])
+        self.x[self.t] = x
+        self.r[self.t] = r
+        self.t += 1
+
+
+class EpisodeStream:
+    """Collects the steps of ``n_envs`` environments and processes each episode when it ends.
+
+    >>> core = Necsa(low=[-1.0], high=[1.0], grid=4, order=1)
+    >>> s = core.stream(n_envs=2)
+    >>> out = s.step(np.zeros((2, 1)), np.ones(2), np.array([False, True]))
+    >>> [(e.env, e.revised.tolist()) for e in out]
+    [(1, [1.0])]
+
+    Episodes that end in the same call are processed in the order of their env index, each with
+    the memory as the previous one left it, exactly as calling :meth:`Necsa.process_episode` in
+    that order would.
+    """
+
+    def __init__(self, core: Necsa, n_envs: int) -> None:
+        if int(n_envs) != n_envs or n_envs < 1:
+            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        self.core = core
+        self.n_envs = int(n_envs)
+        self._episodes = [_Episode(core.dim) for _ in range(self.n_envs)]
+
+    def lengths(self) -> np.ndarray:
+        """Steps collected so far in each env's open episode."""
+        return np.array([e.t for e in self._episodes])
+
+    def step(self, x, rewards, dones) -> list[FinishedEpisode]:
+        """Record one step of every env; close the episodes where ``dones`` is true.
+
+        :param x: vectors of this step, shape ``(n_envs, D)``.
+        :param rewards: raw rewards of this step, shape ``(n_envs,)``.
+        :param dones: termination *or* truncation, shape ``(n_envs,)``: both end a NECSA episode.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        r = np.asarray(rewards, dtype=np.float64).reshape(-1)
+        d = np.asarray(dones, dtype=bool).reshape(-1)
+        n, dim = self.n_envs, self.core.dim
+        if x.shape != (n, dim):
+            raise ValueError(f"x must have shape ({n}, {dim}) (one row per env), got {x.shape}")
+        if r.shape != (n,) or d.shape != (n,):
+            raise ValueError(f"rewards and dones must have shape ({n},), got {r.shape} and {d.shape}")
+        for i, ep in enumerate(self._episodes):
+            ep.append(x[i], r[i])
+        return [self.close(int(i)) for i in np.flatnonzero(d)]
+
+    def close(self, env: int) -> FinishedEpisode:
+        """End env ``env``'s open episode now, process it, and start a new one."""
+        ep = self._episodes[env]
+        if ep.t == 0:
+            raise ValueError(f"env {env} has no steps in its open episode: nothing to close")
+        try:
+            rev = self.core.process(ep.x[: ep.t], ep.r[: ep.t])
+        except ValueError as e:
+            ep.t = 0
+            raise ValueError(f"env {env}: {e}") from None
+        ep.t = 0
+        return FinishedEpisode(env, rev)

@@ -1,0 +1,65 @@
+"""The episodic memory's storage (SPEC section 5): sorted runs, merges, the O(1) mean score."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import necsa.core.memory as memory_module
+from necsa.core import EpisodicMemory
+
+
+def brute_mean_score(m: EpisodicMemory) -> float:
+    st = m.state()
+    a = st.sums / st.counts
+    return float(np.clip((a - m.g_min) / (m.g_max - m.g_min), 0, 1).mean())
+
+
+@pytest.mark.parametrize("min_recent", [1, 64, 4096])
+def test_many_episodes_with_merges_keep_exact_statistics(monkeypatch, min_recent):
+    monkeypatch.setattr(memory_module, "_MIN_RECENT", min_recent)
+    rng = np.random.default_rng(0)
+    m = EpisodicMemory()
+    sums: dict[int, float] = {}
+    counts: dict[int, int] = {}
+    for _ in range(300):
+        keys = rng.integers(0, 3000, size=int(rng.integers(0, 60))).astype(np.uint64)
+        g = float(rng.normal(0, 100))
+        m.add_episode(keys, g)
+        for k in keys.tolist():
+            sums[k] = sums.get(k, 0.0) + g
+            counts[k] = counts.get(k, 0) + 1
+    assert len(m) == len(sums)
+    st = m.state()
+    order = np.argsort(st.keys)
+    assert st.keys[order].tolist() == sorted(sums)
+    np.testing.assert_allclose(st.sums[order], [sums[k] for k in sorted(sums)], rtol=1e-12, atol=1e-9)
+    assert st.counts[order].tolist() == [counts[k] for k in sorted(sums)]
+    assert m.mean_score == pytest.approx(brute_mean_score(m), abs=1e-10)
+    avg, found = m.lookup(np.array([*sorted(sums)[:10], 10**9], dtype=np.uint64))
+    assert found.tolist() == [True] * 10 + [False]
+    assert avg[-1] == 0.0
+
+
+def test_scores_are_fresh_after_the_range_widens():
+    m = EpisodicMemory()
+    m.add_episode(np.array([1], dtype=np.uint64), 0.0)
+    m.add_episode(np.array([2], dtype=np.uint64), 10.0)
+    assert m.scores(np.array([1, 2], dtype=np.uint64))[0].tolist() == [0.0, 1.0]
+    m.add_episode(np.array([], dtype=np.uint64), 20.0)  # only widens the range
+    assert m.scores(np.array([1, 2], dtype=np.uint64))[0].tolist() == [0.0, 0.5]
+    assert m.mean_score == pytest.approx(0.25)
+
+
+def test_non_finite_return_is_refused_and_changes_nothing():
+    m = EpisodicMemory()
+    m.add_episode(np.array([1], dtype=np.uint64), 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        m.add_episode(np.array([2], dtype=np.uint64), float("nan"))
+    assert len(m) == 1 and m.n_episodes == 1
+
+
+def test_nbytes_per_pattern():
+    m = EpisodicMemory()
+    m.add_episode(np.arange(10000, dtype=np.uint64), 1.0)
+    assert m.nbytes / len(m) == 24

@@ -1,0 +1,254 @@
+"""The public entry point: validation, batch lookup, streaming, saving."""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+
+import numpy as np
+import pytest
+
+from necsa import Necsa
+from necsa.core.necsa import FORMAT_VERSION
+
+
+def make_core(**kw) -> Necsa:
+    args = dict(low=-np.ones(3), high=np.ones(3), grid=4, order=2, epsilon=1.0)
+    args.update(kw)
+    return Necsa(**args)
+
+
+def random_episodes(n, dim=3, seed=0, max_len=80):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        t = int(rng.integers(1, max_len))
+        out.append((rng.uniform(-1.2, 1.2, size=(t, dim)), rng.normal(size=t)))
+    return out
+
+
+# ------------------------------------------------------------------ bad input
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(low=[0.0, 1.0, 0.0], high=[1.0, 1.0, 1.0]), r"low\[1\] = 1.0 is not below high\[1\]"),
+        (dict(low=[0.0, -np.inf, 0.0]), r"low\[1\] is -inf: every bound must be finite"),
+        (dict(high=[1.0, np.nan, 1.0]), r"high\[1\] is nan"),
+        (dict(low=[0.0, 0.0], high=[1.0, 1.0, 1.0]), "low has 2 dimensions but high has 3"),
+        (dict(grid=1), "grid must be an integer >= 2"),
+        (dict(grid=2.5), "grid must be an integer >= 2"),
+        (dict(order=0), "order must be an integer >= 1"),
+        (dict(epsilon=-0.1), "epsilon must be a finite number >= 0"),
+        (dict(epsilon=float("nan")), "epsilon must be a finite number >= 0"),
+        (dict(projection_dim=0), "projection_dim must be None or an integer >= 1"),
+    ],
+)
+def test_bad_settings(kw, message):
+    with pytest.raises(ValueError, match=message):
+        make_core(**kw)
+
+
+def test_nan_in_x_names_step_and_dimension():
+    core = make_core()
+    x = np.zeros((5, 3))
+    x[3, 2] = np.nan
+    with pytest.raises(ValueError, match="x holds a non-finite value \\(nan\\) at step 3, dimension 2"):
+        core.process_episode(x, np.zeros(5))
+    x[3, 2] = np.inf
+    with pytest.raises(ValueError, match="at step 3, dimension 2"):
+        core.process_episode(x, np.zeros(5))
+    assert core.memory.n_episodes == 0
+
+
+def test_bad_rewards_and_shapes():
+    core = make_core()
+    r = np.zeros(5)
+    r[4] = np.inf
+    with pytest.raises(ValueError, match="rewards holds a non-finite value \\(inf\\) at step 4"):
+        core.process_episode(np.zeros((5, 3)), r)
+    with pytest.raises(ValueError, match=r"x must have shape \(T, 3\).*got \(5, 4\)"):
+        core.process_episode(np.zeros((5, 4)), np.zeros(5))
+    with pytest.raises(ValueError, match=r"rewards must have shape \(5,\)"):
+        core.process_episode(np.zeros((5, 3)), np.zeros(4))
+    assert core.memory.n_episodes == 0
+
+
+# ------------------------------------------------------------------ lookup and revision
+def test_batch_deltas_match_episode_revision():
+    core = make_core()
+    eps = random_episodes(30)
+    for x, r in eps[:-1]:
+        core.process_episode(x, r)
+    x, r = eps[-1]
+    rev = core.revise(x, r)
+    np.testing.assert_allclose(core.deltas(rev.keys), rev.deltas[: rev.keys.shape[0]])
+    assert 0.0 <= rev.hit_rate <= 1.0
+    assert rev.mean_abs_delta == pytest.approx(np.abs(rev.revised - r).mean())
+
+
+def test_epsilon_scales_deltas_and_can_change():
+    core = make_core(epsilon=1.0)
+    for x, r in random_episodes(20):
+        core.process_episode(x, r)
+    keys = core.keys(random_episodes(1, seed=5)[0][0])
+    d1 = core.deltas(keys)
+    core.epsilon = 2.5
+    np.testing.assert_allclose(core.deltas(keys), 2.5 * d1)
+    with pytest.raises(ValueError, match="epsilon"):
+        core.epsilon = -1
+
+
+# ------------------------------------------------------------------ streaming
+def test_stream_matches_process_episode_in_order_of_completion():
+    n_envs, steps = 3, 400
+    rng = np.random.default_rng(0)
+    xs = rng.uniform(-1.2, 1.2, size=(steps, n_envs, 3))
+    rs = rng.normal(size=(steps, n_envs))
+    dones = rng.random((steps, n_envs)) < 0.05
+    streamed = make_core()
+    s = streamed.stream(n_envs)
+    got = [fe for t in range(steps) for fe in s.step(xs[t], rs[t], dones[t])]
+    assert len(got) == dones.sum()
+
+    plain = make_core()
+    start = np.zeros(n_envs, int)
+    want = []
+    for t in range(steps):
+        for i in np.flatnonzero(dones[t]):
+            want.append((i, plain.process_episode(xs[start[i] : t + 1, i], rs[start[i] : t + 1, i])))
+            start[i] = t + 1
+    for fe, (i, rev) in zip(got, want, strict=True):
+        assert fe.env == i
+        np.testing.assert_array_equal(fe.revised, rev)
+    assert len(streamed.memory) == len(plain.memory)
+    np.testing.assert_array_equal(s.lengths(), steps - start)
+
+
+def test_stream_bad_input():
+    s = make_core().stream(2)
+    with pytest.raises(ValueError, match=r"x must have shape \(2, 3\)"):
+        s.step(np.zeros((3, 3)), np.zeros(2), np.zeros(2, bool))
+    with pytest.raises(ValueError, match="no steps"):
+        s.close(0)
+    x = np.zeros((2, 3))
+    x[1, 0] = np.nan
+    s.step(x, np.zeros(2), np.zeros(2, bool))
+    with pytest.raises(ValueError, match="env 1: x holds a non-finite value"):
+        s.close(1)
+    with pytest.raises(ValueError, match="n_envs"):
+        make_core().stream(0)
+
+
+# ------------------------------------------------------------------ saving
+def filled_core(**kw) -> Necsa:
+    core = make_core(**kw)
+    for x, r in random_episodes(25, dim=core.dim):
+        core.process_episode(x, r)
+    return core
+
+
+@pytest.mark.parametrize("kw", [{}, {"projection_dim": 2, "seed": 3}])
+def test_save_load_round_trip(tmp_path, kw):
+    core = filled_core(**kw)
+    path = core.save(tmp_path / "core.npz")
+    loaded = Necsa.load(path)
+    assert loaded.config == core.config
+    a, b = core.memory.state(), loaded.memory.state()
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_array_equal(a.sums, b.sums)
+    np.testing.assert_array_equal(a.counts, b.counts)
+    assert (a.g_min, a.g_max, a.n_episodes) == (b.g_min, b.g_max, b.n_episodes)
+    assert loaded.memory.mean_score == pytest.approx(core.memory.mean_score, abs=1e-12)
+    # both continue identically
+    x, r = random_episodes(1, seed=9)[0]
+    np.testing.assert_array_equal(core.process_episode(x, r), loaded.process_episode(x, r))
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_empty_core_round_trip(tmp_path):
+    loaded = Necsa.load(make_core().save(tmp_path / "c.npz"))
+    assert len(loaded.memory) == 0 and loaded.memory.n_episodes == 0
+
+
+def test_saved_file_is_plain_arrays(tmp_path):
+    path = filled_core().save(tmp_path / "c.npz")
+    with np.load(path, allow_pickle=False) as f:
+        meta = json.loads(str(f["meta"]))
+        assert meta["version"] == FORMAT_VERSION
+        assert set(f.files) == {"meta", "keys", "sums", "counts"}
+
+
+def test_truncated_file_fails_clearly(tmp_path):
+    path = filled_core().save(tmp_path / "c.npz")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        Necsa.load(path)
+
+
+def rewrite_meta(path, **changes):
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta.update(changes)
+    arrays["meta"] = np.array(json.dumps(meta))
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def test_other_version_fails_clearly(tmp_path):
+    path = filled_core().save(tmp_path / "c.npz")
+    rewrite_meta(path, version=FORMAT_VERSION + 1)
+    with pytest.raises(ValueError, match=f"file format version {FORMAT_VERSION + 1}"):
+        Necsa.load(path)
+
+
+def test_load_memory_for_other_dimensions_fails_and_changes_nothing(tmp_path):
+    path = filled_core().save(tmp_path / "c.npz")
+    other = Necsa(-np.ones(4), np.ones(4), grid=4, order=2)
+    x, r = random_episodes(3, dim=4)[0]
+    other.process_episode(x, r)
+    before = other.memory.state()
+    with pytest.raises(ValueError, match="other settings \\(high, low differ\\)"):
+        other.load_memory(path)
+    after = other.memory.state()
+    np.testing.assert_array_equal(before.keys, after.keys)
+    # same settings but another epsilon: fine
+    same = make_core(epsilon=0.3)
+    same.load_memory(path)
+    assert len(same.memory) > 0 and same.epsilon == 0.3
+
+
+def test_corrupt_memory_arrays_fail(tmp_path):
+    path = filled_core().save(tmp_path / "c.npz")
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["keys"] = arrays["keys"][::-1].copy()
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    with pytest.raises(ValueError, match="not strictly increasing"):
+        Necsa.load(path)
+
+
+def test_not_a_zip(tmp_path):
+    p = tmp_path / "x.npz"
+    p.write_text("hello")
+    with pytest.raises(ValueError, match="not a readable NECSA file"):
+        Necsa.load(p)
+
+
+def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch):
+    core = filled_core()
+    path = core.save(tmp_path / "c.npz")
+    old = path.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", boom)
+    with pytest.raises(OSError, match="disk full"):
+        core.save(path)
+    assert path.read_bytes() == old
+    assert os.listdir(tmp_path) == ["c.npz"]
+    assert zipfile.is_zipfile(path)
