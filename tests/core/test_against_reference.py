@@ -14,8 +14,10 @@ from tests.reference import ReferenceNecsa
 
 @pytest.fixture(autouse=True)
 def tiny_recent_run(monkeypatch):
-    """Merge the memory's recent run into the main run often, so that both paths are exercised."""
+    """Merge the memory's recent run into the main run often, and index small main runs, so that
+    every lookup path is exercised."""
     monkeypatch.setattr(memory_module, "_MIN_RECENT", 8)
+    monkeypatch.setattr(memory_module, "_MIN_INDEXED", 8)
 
 
 def check_memory_matches(core: Necsa, ref: ReferenceNecsa, episodes) -> None:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import necsa.core.memory as memory_module
-from necsa.core import EpisodicMemory
+from necsa.core import EpisodicMemory, mix64
 
 
 def brute_mean_score(m: EpisodicMemory) -> float:
@@ -16,14 +16,22 @@ def brute_mean_score(m: EpisodicMemory) -> float:
 
 
 @pytest.mark.parametrize("min_recent", [1, 64, 4096])
-def test_many_episodes_with_merges_keep_exact_statistics(monkeypatch, min_recent):
+@pytest.mark.parametrize("spread", ["small integers", "hashed"])
+def test_many_episodes_with_merges_keep_exact_statistics(monkeypatch, min_recent, spread):
+    """Small integer keys all share one directory bucket (the binary-search fallback); hashed keys
+    use the directory windows."""
     monkeypatch.setattr(memory_module, "_MIN_RECENT", min_recent)
+    monkeypatch.setattr(memory_module, "_MIN_INDEXED", 16)
     rng = np.random.default_rng(0)
+    if spread == "hashed":
+        universe = mix64(np.arange(3000, dtype=np.uint64))
+    else:
+        universe = np.arange(3000, dtype=np.uint64)
     m = EpisodicMemory()
     sums: dict[int, float] = {}
     counts: dict[int, int] = {}
     for _ in range(300):
-        keys = rng.integers(0, 3000, size=int(rng.integers(0, 60))).astype(np.uint64)
+        keys = universe[rng.integers(0, 3000, size=int(rng.integers(0, 60)))]
         g = float(rng.normal(0, 100))
         m.add_episode(keys, g)
         for k in keys.tolist():
@@ -36,7 +44,7 @@ def test_many_episodes_with_merges_keep_exact_statistics(monkeypatch, min_recent
     np.testing.assert_allclose(st.sums[order], [sums[k] for k in sorted(sums)], rtol=1e-12, atol=1e-9)
     assert st.counts[order].tolist() == [counts[k] for k in sorted(sums)]
     assert m.mean_score == pytest.approx(brute_mean_score(m), abs=1e-10)
-    avg, found = m.lookup(np.array([*sorted(sums)[:10], 10**9], dtype=np.uint64))
+    avg, found = m.lookup(np.array([*sorted(sums)[:10], 2**63 + 12345], dtype=np.uint64))
     assert found.tolist() == [True] * 10 + [False]
     assert avg[-1] == 0.0
 
@@ -61,5 +69,7 @@ def test_non_finite_return_is_refused_and_changes_nothing():
 
 def test_nbytes_per_pattern():
     m = EpisodicMemory()
-    m.add_episode(np.arange(10000, dtype=np.uint64), 1.0)
-    assert m.nbytes / len(m) == 24
+    m.add_episode(mix64(np.arange(100000, dtype=np.uint64)), 1.0)
+    m._merge()
+    # 24 bytes of data; the directory adds 2 to 4 bytes (int32, 1 to 2 keys per bucket)
+    assert 26 <= m.nbytes / len(m) <= 28.1

@@ -2,9 +2,10 @@
 
 Storage is two sorted runs of ``(key, return sum, count)``: a large main run and a small recent run
 that takes the new patterns of each episode. When the recent run grows past about
-``32 * sqrt(len(main))`` entries it is merged into the main run. Lookups are binary searches
-(``numpy.searchsorted``) in both runs; every operation is vectorised over the keys of an episode
-or a batch. At 24 bytes per pattern, a million patterns take about 24 MB.
+``64 * sqrt(len(main))`` entries it is merged into the main run. The main run is looked up through
+a bucket directory over the keys' top bits, the small recent run by binary search; every operation
+is vectorised over the keys of an episode or a batch. 24 bytes per pattern plus 2 to 4 for the
+directory: a million patterns take about 26 MB.
 
 Scores are computed at lookup time from the current ``G_min`` / ``G_max`` (SPEC section 5,
 "ours"), so they are never stale; the mean score ``c_bar`` is kept in O(1) per updated pattern
@@ -42,37 +43,88 @@ class MemoryState:
     n_episodes: int
 
 
+_MIN_INDEXED = 4096  # runs shorter than this use a plain binary search
+_MAX_WINDOW = 32  # a run whose fullest bucket holds more keys than this uses a binary search
+
+
 class _Run:
-    """One sorted run of patterns."""
+    """One sorted run of patterns; the main run (``indexed``) has a bucket directory over the keys' top bits.
 
-    __slots__ = ("keys", "sums", "counts")
+    Pattern keys are 64-bit hashes, spread evenly: the directory maps the top ``b`` bits of a key
+    (``2^b <= n``, so 1 to 2 keys per bucket on average) to the start of its bucket, and a lookup
+    compares one short, contiguous window of keys (as wide as the fullest bucket, about 10 for a
+    million keys) instead of running a binary search (one cache miss instead of about 20). Keys
+    that are not spread evenly (say small integers) stay correct: the run falls back to
+    ``numpy.searchsorted`` when its fullest bucket is wider than ``_MAX_WINDOW``.
+    """
 
-    def __init__(self, keys=None, sums=None, counts=None) -> None:
+    __slots__ = ("keys", "sums", "counts", "indexed", "_padded", "_dir", "_shift", "_window")
+
+    def __init__(self, keys=None, sums=None, counts=None, indexed: bool = False) -> None:
         self.keys = np.empty(0, np.uint64) if keys is None else keys
         self.sums = np.empty(0, np.float64) if sums is None else sums
         self.counts = np.empty(0, np.int64) if counts is None else counts
+        self.indexed = indexed
+        self._build_directory()
+
+    def _build_directory(self) -> None:
+        n = self.keys.shape[0]
+        self._dir = None
+        if not self.indexed or n < _MIN_INDEXED:
+            return
+        bits = n.bit_length() - 1  # 2^bits <= n < 2^(bits + 1)
+        shift = np.uint64(64 - bits)
+        sizes = np.bincount((self.keys >> shift).astype(np.intp), minlength=1 << bits)
+        window = int(sizes.max())
+        if window > _MAX_WINDOW:
+            return
+        self._shift = shift
+        self._window = np.arange(window)
+        self._dir = np.zeros(1 << bits, np.int32 if n < 2**31 else np.int64)
+        np.cumsum(sizes[:-1], out=self._dir[1:])
+        # pad with copies of the last key so that every window stays inside the array
+        self._padded = np.concatenate([self.keys, np.full(window, self.keys[-1])])
 
     def __len__(self) -> int:
         return self.keys.shape[0]
 
+    @property
+    def nbytes(self) -> int:
+        extra = 0 if self._dir is None else self._dir.nbytes + self._padded.nbytes - self.keys.nbytes
+        return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes + extra
+
     def find(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions of ``q`` in this run (clipped) and whether each key is present."""
+        """Positions of ``q`` in this run (always valid indices) and whether each key is present."""
         n = self.keys.shape[0]
         if n == 0:
             return np.zeros(q.shape[0], np.intp), np.zeros(q.shape[0], bool)
-        pos = np.searchsorted(self.keys, q)
+        if self._dir is None:
+            pos = np.searchsorted(self.keys, q)
+            np.minimum(pos, n - 1, out=pos)
+            return pos, self.keys[pos] == q
+        start = self._dir[q >> self._shift].astype(np.intp)
+        # keys are unique, so a key equal to q anywhere in the window is q itself
+        hit = self._padded[start[:, None] + self._window] == q[:, None]
+        pos = start + hit.argmax(axis=1)
         np.minimum(pos, n - 1, out=pos)
-        return pos, self.keys[pos] == q
+        return pos, hit.any(axis=1)
 
     def insert(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> None:
         """Insert sorted keys that are not in the run yet."""
         if len(self) == 0:
             self.keys, self.sums, self.counts = keys.copy(), sums.copy(), counts.copy()
-            return
-        pos = np.searchsorted(self.keys, keys)
-        self.keys = np.insert(self.keys, pos, keys)
-        self.sums = np.insert(self.sums, pos, sums)
-        self.counts = np.insert(self.counts, pos, counts)
+        else:
+            n, m = self.keys.shape[0], keys.shape[0]
+            at = np.searchsorted(self.keys, keys) + np.arange(m)  # where the new keys land
+            old = np.ones(n + m, bool)
+            old[at] = False
+            for name, new in (("keys", keys), ("sums", sums), ("counts", counts)):
+                cur = getattr(self, name)
+                out = np.empty(n + m, cur.dtype)
+                out[at] = new
+                out[old] = cur
+                setattr(self, name, out)
+        self._build_directory()
 
 
 class EpisodicMemory:
@@ -83,7 +135,7 @@ class EpisodicMemory:
     """
 
     def __init__(self) -> None:
-        self._main = _Run()
+        self._main = _Run(indexed=True)
         self._recent = _Run()
         self.g_min = math.inf
         self.g_max = -math.inf
@@ -108,22 +160,34 @@ class EpisodicMemory:
             return 0.0
         return min(1.0, max(0.0, (self._sum_avg / n - self.g_min) / span))
 
+    def _locate(self, q: np.ndarray):
+        """Positions and presence of keys ``q`` in the main run and (where not in main) the recent run."""
+        pos_m, in_m = self._main.find(q)
+        pos_r, in_r = self._recent.find(q)
+        in_r &= ~in_m
+        return pos_m, in_m, pos_r, in_r
+
+    def _gather(self, located) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sums, counts (1 where absent, so that ``s / c`` is defined) and presence of located keys."""
+        pos_m, in_m, pos_r, in_r = located
+        main, recent = self._main, self._recent
+        s = np.where(in_m, main.sums[pos_m] if len(main) else 0.0, recent.sums[pos_r] if len(recent) else 0.0)
+        c = np.where(in_m, main.counts[pos_m] if len(main) else 1, recent.counts[pos_r] if len(recent) else 1)
+        found = in_m | in_r
+        c[~found] = 1
+        return s, c, found
+
+    def _deltas(self, s, c, found, epsilon: float) -> np.ndarray:
+        span = self.return_range
+        if span == 0.0 or not found.any():
+            return np.zeros(found.shape[0])
+        score = np.clip((s / c - self.g_min) / span, 0.0, 1.0)
+        return np.where(found, epsilon * (score - self.mean_score), 0.0)
+
     def lookup(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Average return ``A_p`` of each key (0 where absent) and whether it is stored."""
-        q = np.asarray(keys, dtype=np.uint64)
-        pos, found = self._main.find(q)
-        avg = np.zeros(q.shape[0])
-        if found.any():
-            p = pos[found]
-            avg[found] = self._main.sums[p] / self._main.counts[p]
-        if len(self._recent):
-            pos_r, found_r = self._recent.find(q)
-            found_r &= ~found
-            if found_r.any():
-                p = pos_r[found_r]
-                avg[found_r] = self._recent.sums[p] / self._recent.counts[p]
-            found = found | found_r
-        return avg, found
+        s, c, found = self._gather(self._locate(np.asarray(keys, dtype=np.uint64)))
+        return np.where(found, s / c, 0.0), found
 
     def scores(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Reward confidence scores ``c_p`` in [0, 1] (0 where absent) and whether each key is stored."""
@@ -132,17 +196,12 @@ class EpisodicMemory:
         if span == 0.0:
             return np.zeros_like(avg), found
         c = np.clip((avg - self.g_min) / span, 0.0, 1.0)
-        c[~found] = 0.0
-        return c, found
+        return np.where(found, c, 0.0), found
 
     def deltas(self, keys: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
         """Reward deltas ``epsilon * (c_p - c_bar)`` (0 for absent keys) and the found mask."""
-        c, found = self.scores(keys)
-        if self.return_range == 0.0:
-            return np.zeros(c.shape[0]), found
-        d = epsilon * (c - self.mean_score)
-        d[~found] = 0.0
-        return d, found
+        s, c, found = self._gather(self._locate(np.asarray(keys, dtype=np.uint64)))
+        return self._deltas(s, c, found, epsilon), found
 
     # ----------------------------------------------------------------------------- updates
     def add_episode(self, keys: np.ndarray, episode_return: float) -> None:
@@ -150,37 +209,49 @@ class EpisodicMemory:
 
         An episode without any full window (``keys`` empty) still updates ``G_min`` / ``G_max``.
         """
+        self._update(keys, episode_return, None)
+
+    def revise_and_add(self, keys: np.ndarray, episode_return: float, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+        """``deltas(keys, epsilon)`` with the memory as it stands, then ``add_episode`` — in one pass.
+
+        Returns the deltas and the found mask, exactly as :meth:`deltas` would before the update.
+        """
+        return self._update(keys, episode_return, float(epsilon))
+
+    def _update(self, keys, episode_return, epsilon):
         g = float(episode_return)
         if not math.isfinite(g):
             raise ValueError(f"episode return must be finite, got {g!r}")
+        q = np.asarray(keys, dtype=np.uint64)
+        u, inv, cnt = np.unique(q, return_inverse=True, return_counts=True)
+        main, recent = self._main, self._recent
+        located = self._locate(u)
+        pos_m, in_m, pos_r, in_r = located
+        out = None
+        if epsilon is not None:
+            s, c, found = self._gather(located)
+            out = (self._deltas(s, c, found, epsilon)[inv], found[inv])
         self.g_min = min(self.g_min, g)
         self.g_max = max(self.g_max, g)
         self.n_episodes += 1
-        q = np.asarray(keys, dtype=np.uint64)
-        if q.shape[0] == 0:
-            return
-        u, cnt = np.unique(q, return_counts=True)
-        cnt = cnt.astype(np.int64)
-        todo = np.ones(u.shape[0], bool)
-        for run in (self._main, self._recent):
-            if len(run) == 0:
-                continue
-            pos, found = run.find(u)
-            found &= todo
-            if not found.any():
-                continue
-            p = pos[found]
-            old = run.sums[p] / run.counts[p]
-            run.sums[p] += g * cnt[found]
-            run.counts[p] += cnt[found]
-            self._sum_avg += float((run.sums[p] / run.counts[p] - old).sum())
-            todo &= ~found
-        if todo.any():
-            new_cnt = cnt[todo]
-            self._recent.insert(u[todo], g * new_cnt.astype(np.float64), new_cnt)
-            self._sum_avg += g * int(todo.sum())
-            if len(self._recent) > max(_MIN_RECENT, 32 * math.isqrt(len(self._main))):
+        if u.shape[0] == 0:
+            return out
+        for run, pos, present in ((main, pos_m, in_m), (recent, pos_r, in_r)):
+            if present.any():
+                p = pos[present]
+                k = cnt[present]
+                old = run.sums[p] / run.counts[p]
+                run.sums[p] += g * k
+                run.counts[p] += k
+                self._sum_avg += float((run.sums[p] / run.counts[p] - old).sum())
+        new = ~(in_m | in_r)
+        if new.any():
+            new_cnt = cnt[new].astype(np.int64)
+            recent.insert(u[new], g * new_cnt, new_cnt)
+            self._sum_avg += g * int(new_cnt.shape[0])
+            if len(recent) > max(_MIN_RECENT, 64 * math.isqrt(len(main))):
                 self._merge()
+        return out
 
     def _merge(self) -> None:
         """Fold the recent run into the main run, and recompute ``sum A_p`` exactly."""
@@ -222,7 +293,7 @@ class EpisodicMemory:
         for run in (keys[:k], keys[k:]):
             if run.shape[0] > 1 and not np.all(run[1:] > run[:-1]):
                 raise ValueError("memory keys are not strictly increasing: the file is corrupt")
-        if k and n > k and _Run(keys[:k]).find(keys[k:])[1].any():
+        if k and n > k and np.isin(keys[k:], keys[:k]).any():
             raise ValueError("memory runs share keys: the file is corrupt")
         if n and (counts.min() < 1 or not np.isfinite(sums).all()):
             raise ValueError("memory has counts below 1 or non-finite return sums: the file is corrupt")
@@ -231,7 +302,7 @@ class EpisodicMemory:
         if not math.isfinite(state.sum_of_averages):
             raise ValueError("memory's sum of averages is not finite: the file is corrupt")
         m = cls()
-        m._main = _Run(keys[:k].copy(), sums[:k].copy(), counts[:k].copy())
+        m._main = _Run(keys[:k].copy(), sums[:k].copy(), counts[:k].copy(), indexed=True)
         m._recent = _Run(keys[k:].copy(), sums[k:].copy(), counts[k:].copy())
         m.g_min, m.g_max, m.n_episodes = float(state.g_min), float(state.g_max), int(state.n_episodes)
         m._sum_avg = float(state.sum_of_averages)
@@ -244,7 +315,7 @@ class EpisodicMemory:
     @property
     def nbytes(self) -> int:
         """Bytes held by the memory's arrays."""
-        return sum(a.nbytes for r in (self._main, self._recent) for a in (r.keys, r.sums, r.counts))
+        return self._main.nbytes + self._recent.nbytes
 
     def __repr__(self) -> str:
         return (

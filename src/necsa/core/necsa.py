@@ -217,28 +217,38 @@ class Necsa:
         """Batch lookup for replay buffers: ``epsilon * (c_p - c_bar)`` per key, 0 for unknown keys."""
         return self.memory.deltas(np.asarray(keys, dtype=np.uint64), self.epsilon)[0]
 
-    def revise(self, x, rewards) -> Revision:
-        """Revise one finished episode with the current memory, without adding it to the memory."""
+    def _episode(self, x, rewards) -> tuple[np.ndarray, np.ndarray, float]:
         x = self._check_x(x)
         r = np.asarray(rewards, dtype=np.float64)
         if r.ndim != 1 or r.shape[0] != x.shape[0]:
             raise ValueError(f"rewards must have shape ({x.shape[0]},) to match x, got {r.shape}")
         _check_finite("rewards", r)
-        keys = pattern_keys(self.abstraction.cell_keys(x), self.order)
-        d, found = self.memory.deltas(keys, self.epsilon)
+        return r, pattern_keys(self.abstraction.cell_keys(x), self.order), math.fsum(r.tolist())
+
+    @staticmethod
+    def _revision(r: np.ndarray, keys: np.ndarray, d: np.ndarray, found: np.ndarray, g: float) -> Revision:
         deltas = np.zeros(r.shape[0])
         deltas[: d.shape[0]] = d
-        return Revision(r + deltas, deltas, keys, found, math.fsum(r.tolist()))
+        return Revision(r + deltas, deltas, keys, found, g)
+
+    def revise(self, x, rewards) -> Revision:
+        """Revise one finished episode with the current memory, without adding it to the memory."""
+        r, keys, g = self._episode(x, rewards)
+        d, found = self.memory.deltas(keys, self.epsilon)
+        return self._revision(r, keys, d, found, g)
 
     def add(self, revision: Revision) -> None:
         """Add an episode, as returned by :meth:`revise`, to the memory."""
         self.memory.add_episode(revision.keys, revision.episode_return)
 
     def process(self, x, rewards) -> Revision:
-        """Revise one finished episode with the memory as it stood before it, then add it."""
-        rev = self.revise(x, rewards)
-        self.add(rev)
-        return rev
+        """Revise one finished episode with the memory as it stood before it, then add it.
+
+        Same result as ``rev = revise(x, rewards); add(rev)``, in one pass over the memory.
+        """
+        r, keys, g = self._episode(x, rewards)
+        d, found = self.memory.revise_and_add(keys, g, self.epsilon)
+        return self._revision(r, keys, d, found, g)
 
     def process_episode(self, x, rewards) -> np.ndarray:
         """Revised rewards ``(T,)`` of one finished episode; the episode is then added to the memory.

@@ -1,0 +1,221 @@
+"""Speed and memory of the NECSA core against a plain Python version of the authors' scheme.
+
+Run:  python benchmarks/core.py [--steps 1000000] [--plain-steps 200000] [--out benchmarks/results/core.json]
+
+Both implementations process the same generated traces (smooth AR(1) state-action vectors),
+one after the other in this one process, so the ratio compares like with like. The plain scheme
+is the authors' data layout: a string key per cell (the mixed-radix integer as text), patterns
+joined with "-", a dict of dicts as memory, a Python loop per step (numpy for the projection, as
+the authors do), with this project's arithmetic (every occurrence counts, fresh scores, a running
+sum for the mean score) so that both compute the same revised rewards, which is checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from necsa import Necsa
+
+
+class AuthorsScheme:
+    def __init__(self, low, high, grid, order, epsilon, projection=None):
+        self.grid, self.order, self.epsilon, self.projection = grid, order, epsilon, projection
+        if projection is not None:
+            a, b = low[:, None] * projection, high[:, None] * projection
+            low, high = np.minimum(a, b).sum(0), np.maximum(a, b).sum(0)
+        self.low = [float(v) for v in low]
+        self.width = [float((u - lo) / grid) or 1.0 for lo, u in zip(low, high, strict=True)]
+        self.memory: dict[str, dict[str, float]] = {}
+        self.g_min, self.g_max, self.sum_avg = math.inf, -math.inf, 0.0
+
+    def cell(self, row) -> str:
+        if self.projection is not None:
+            row = np.dot(row, self.projection)
+        key = 0
+        for k, v in enumerate(row.tolist()):
+            i = min(max(math.floor((v - self.low[k]) / self.width[k]), 0), self.grid - 1)
+            key += i * self.grid**k
+        return str(key)
+
+    def process_episode(self, xs, rewards) -> list[float]:
+        cells = [self.cell(row) for row in xs]
+        keys = ["-".join(cells[t : t + self.order]) for t in range(len(cells) - self.order + 1)]
+        revised = rewards.tolist()
+        span = self.g_max - self.g_min
+        if span > 0 and self.memory:
+            c_bar = (self.sum_avg / len(self.memory) - self.g_min) / span
+            for t, k in enumerate(keys):
+                e = self.memory.get(k)
+                if e is not None:
+                    c = min(1.0, max(0.0, (e["sum"] / e["count"] - self.g_min) / span))
+                    revised[t] += self.epsilon * (c - c_bar)
+        g = math.fsum(rewards.tolist())
+        self.g_min, self.g_max = min(self.g_min, g), max(self.g_max, g)
+        for k in keys:
+            e = self.memory.get(k)
+            if e is None:
+                self.memory[k] = {"sum": g, "count": 1}
+                self.sum_avg += g
+            else:
+                old = e["sum"] / e["count"]
+                e["sum"] += g
+                e["count"] += 1
+                self.sum_avg += e["sum"] / e["count"] - old
+        return revised
+
+
+def traces(n_episodes, length, obs_dim, act_dim, obs_scale, act_high, seed):
+    """Smooth state-action episodes: AR(1) observations, tanh-squashed AR(1) actions."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n_episodes):
+        noise = rng.normal(size=(length, obs_dim + act_dim))
+        x = np.empty_like(noise)
+        x[0] = noise[0]
+        for t in range(1, length):
+            x[t] = 0.95 * x[t - 1] + 0.31 * noise[t]
+        x[:, :obs_dim] *= obs_scale
+        x[:, obs_dim:] = act_high * np.tanh(x[:, obs_dim:])
+        r = 1.0 + 0.1 * x[:, 0] - 0.01 * (x[:, obs_dim:] ** 2).sum(1)
+        yield x, r
+
+
+def deep_size(obj, seen=None) -> int:
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return 0
+    seen.add(id(obj))
+    size = sys.getsizeof(obj)
+    if isinstance(obj, dict):
+        size += sum(deep_size(k, seen) + deep_size(v, seen) for k, v in obj.items())
+    return size
+
+
+def measure_suite(name, obs_dim, act_dim, obs_bound, act_high, grid, order, projection_dim, steps, plain_steps, seed):
+    length = 1000
+    low = np.concatenate([-obs_bound * np.ones(obs_dim), -act_high * np.ones(act_dim)])
+    high = -low
+    core = Necsa(low, high, grid=grid, order=order, epsilon=1.0, projection_dim=projection_dim, seed=seed)
+    plain = AuthorsScheme(low, high, grid, order, 1.0, core.abstraction.projection)
+    n_eps = steps // length
+    n_plain = plain_steps // length
+    t_core = t_core_head = t_plain = 0.0
+    max_diff = 0.0
+    gen = traces(n_eps, length, obs_dim, act_dim, obs_bound / 4, act_high, seed)
+    for i, (x, r) in enumerate(tqdm(gen, total=n_eps, desc=name, unit="ep", leave=False)):
+        t0 = time.perf_counter()
+        got = core.process_episode(x, r)
+        dt = time.perf_counter() - t0
+        t_core += dt
+        if i < n_plain:
+            t_core_head += dt
+            t0 = time.perf_counter()
+            want = plain.process_episode(x, r)
+            t_plain += time.perf_counter() - t0
+            max_diff = max(max_diff, float(np.abs(got - np.asarray(want)).max()))
+    n_patterns_run = len(core.memory)
+    # lookup batches of 256 keys (the replay-buffer path), half known, half unknown
+    rng = np.random.default_rng(seed)
+    st = core.memory.state()
+    known = st.keys[rng.integers(0, st.keys.shape[0], size=(200, 128))]
+    unknown = rng.integers(0, 2**63, size=(200, 128)).astype(np.uint64)
+    batches = np.concatenate([known, unknown], axis=1)
+    for b in batches[:20]:
+        core.deltas(b)
+    t0 = time.perf_counter()
+    for b in batches:
+        core.deltas(b)
+    lookup_us = (time.perf_counter() - t0) / len(batches) * 1e6
+    return {
+        "suite": name,
+        "dims": f"{obs_dim}+{act_dim}" + (f" -> {projection_dim}" if projection_dim else ""),
+        "grid": grid,
+        "order": order,
+        "steps": n_eps * length,
+        "core_us_per_step": t_core / (n_eps * length) * 1e6,
+        "plain_steps": n_plain * length,
+        "core_us_per_step_same_steps": t_core_head / max(1, n_plain * length) * 1e6,
+        "plain_us_per_step": t_plain / max(1, n_plain * length) * 1e6,
+        "speedup": t_plain / t_core_head if t_core_head else float("nan"),
+        "max_abs_difference": max_diff,
+        "patterns_after_run": n_patterns_run,
+        "core_bytes_per_pattern_after_run": core.memory.nbytes / max(1, n_patterns_run),
+        "plain_bytes_per_pattern_after_run": deep_size(plain.memory) / max(1, len(plain.memory)) if n_plain else None,
+        "lookup_256_us": lookup_us,
+    }
+
+
+def memory_at_one_million(order=3, seed=0):
+    """Bytes per pattern and lookup time with exactly 1M stored patterns, for both layouts."""
+    rng = np.random.default_rng(seed)
+    core = Necsa(-np.ones(2), np.ones(2), grid=5, order=order)
+    for _ in range(1000):
+        core.memory.add_episode(rng.integers(0, 2**63, size=1000).astype(np.uint64), float(rng.normal()))
+    n = len(core.memory)
+    keys = core.memory.state().keys
+    batches = keys[rng.integers(0, n, size=(500, 256))]
+    for b in batches[:20]:
+        core.deltas(b)
+    t0 = time.perf_counter()
+    for b in batches:
+        core.deltas(b)
+    lookup_us = (time.perf_counter() - t0) / len(batches) * 1e6
+    # the authors' dict of dicts with 1M keys of three joined Hopper-sized cell strings
+    cells = rng.integers(0, 5**14, size=(n, order))
+    d = {"-".join(map(str, row)): {"sum": float(i), "count": 1} for i, row in enumerate(cells.tolist())}
+    plain_bytes = deep_size(d) / len(d)
+    return {
+        "patterns": n,
+        "core_bytes_per_pattern": core.memory.nbytes / n,
+        "plain_bytes_per_pattern": plain_bytes,
+        "lookup_256_us": lookup_us,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=1_000_000, help="env steps for the core (default 1M)")
+    ap.add_argument("--plain-steps", type=int, default=200_000, help="steps also run by the plain scheme")
+    ap.add_argument("--humanoid-plain-steps", type=int, default=50_000)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/core.json"))
+    args = ap.parse_args()
+    results = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
+        "numpy": np.__version__,
+        "suites": [
+            measure_suite("hopper", 11, 3, 10.0, 1.0, 5, 3, None, args.steps, args.plain_steps, 0),
+            measure_suite("humanoid", 348, 17, 6.0, 0.4, 6, 3, 24, args.steps, args.humanoid_plain_steps, 0),
+        ],
+        "one_million_patterns": memory_at_one_million(),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    for s in results["suites"]:
+        print(
+            f"{s['suite']:9s} {s['dims']:>12s}: core {s['core_us_per_step']:.3f} us/step over {s['steps']} steps; "
+            f"same {s['plain_steps']} steps: core {s['core_us_per_step_same_steps']:.3f} vs plain "
+            f"{s['plain_us_per_step']:.2f} us/step = {s['speedup']:.0f}x; "
+            f"{s['patterns_after_run']} patterns; lookup of 256 keys {s['lookup_256_us']:.1f} us; "
+            f"max |difference| {s['max_abs_difference']:.1e}"
+        )
+    m = results["one_million_patterns"]
+    print(
+        f"at {m['patterns']} patterns: core {m['core_bytes_per_pattern']:.1f} B/pattern, "
+        f"authors' dict of dicts {m['plain_bytes_per_pattern']:.0f} B/pattern; "
+        f"lookup of 256 keys {m['lookup_256_us']:.1f} us"
+    )
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
