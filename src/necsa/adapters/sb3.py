@@ -1,0 +1,205 @@
+"""Stable-Baselines3: a replay buffer that puts NECSA into any off-policy algorithm (SPEC section 7).
+
+>>> from stable_baselines3 import TD3  # doctest: +SKIP
+>>> model = TD3("MlpPolicy", env, replay_buffer_class=NecsaReplayBuffer,  # doctest: +SKIP
+...             replay_buffer_kwargs=dict(necsa=core, revision="episode"))
+
+Every ``add`` records where each env's transition went; when an env's episode ends (termination
+or truncation) the buffer hands that episode's vectors and raw rewards to the core in one call:
+
+- ``revision="episode"`` (paper): the revised rewards are written into that env's slots of the
+  buffer (only the slots that still hold the episode, so wrap-around is safe);
+- ``revision="sample"``: the buffer keeps raw rewards and each transition's pattern key; deltas
+  are looked up with the current memory when a batch is sampled.
+
+Bootstrapping is untouched: SB3 still treats truncation as non-terminal through ``timeouts``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from necsa.core import Necsa
+
+__all__ = ["NecsaReplayBuffer", "EpisodeRecord"]
+
+Mode = Literal["state_action", "state"]
+RevisionMode = Literal["episode", "sample"]
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """What NECSA did with one finished episode (one row of a run's ``episodes.csv``)."""
+
+    env: int
+    length: int
+    raw_return: float
+    revised_return: float
+    patterns: int
+    mean_score: float
+    hit_rate: float
+    mean_abs_delta: float
+
+
+class NecsaReplayBuffer(ReplayBuffer):
+    """An SB3 ``ReplayBuffer`` whose rewards are revised by a :class:`~necsa.Necsa` core.
+
+    :param necsa: the core; its width must be ``obs_dim + act_dim`` (``state_action``) or
+        ``obs_dim`` (``state``).
+    :param mode: ``state_action`` (x = concat(s, a), with a the action sent to the env, in the
+        env's own range) or ``state`` (x = s).
+    :param revision: ``episode`` or ``sample`` (see the module docstring).
+    Other parameters are those of ``stable_baselines3.common.buffers.ReplayBuffer``.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: Any = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        *,
+        necsa: Necsa,
+        mode: Mode = "state_action",
+        revision: RevisionMode = "episode",
+    ) -> None:
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        if mode not in ("state_action", "state"):
+            raise ValueError(f"mode must be 'state_action' or 'state', got {mode!r}")
+        if revision not in ("episode", "sample"):
+            raise ValueError(f"revision must be 'episode' or 'sample', got {revision!r}")
+        if not isinstance(observation_space, spaces.Box):
+            raise ValueError("NecsaReplayBuffer needs a Box observation space (use hidden features otherwise)")
+        obs_dim = int(np.prod(observation_space.shape))
+        act_dim = int(np.prod(action_space.shape)) if isinstance(action_space, spaces.Box) else 0
+        if mode == "state_action" and not isinstance(action_space, spaces.Box):
+            raise ValueError("mode 'state_action' needs a Box action space; use mode 'state'")
+        want = obs_dim + act_dim if mode == "state_action" else obs_dim
+        if necsa.dim != want:
+            raise ValueError(
+                f"the NECSA core takes vectors of width {necsa.dim}, but mode {mode!r} gives {want} "
+                f"(observation {obs_dim}" + (f" + action {act_dim})" if mode == "state_action" else ")")
+            )
+        self.necsa = necsa
+        self.mode = mode
+        self.revision = revision
+        self.raw_rewards = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        if revision == "sample":
+            self.pattern_keys = np.zeros((self.buffer_size, self.n_envs), dtype=np.uint64)
+            self.has_key = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+        self._act_low = self._act_high = None
+        if isinstance(action_space, spaces.Box):
+            self._act_low = action_space.low.astype(np.float64).reshape(-1)
+            self._act_high = action_space.high.astype(np.float64).reshape(-1)
+        # open episode of each env: vectors, raw rewards and buffer positions, grown as needed
+        self._ep_x = np.zeros((self.n_envs, 1024, want))
+        self._ep_r = np.zeros((self.n_envs, 1024))
+        self._ep_pos = np.zeros((self.n_envs, 1024), dtype=np.int64)
+        self._ep_len = np.zeros(self.n_envs, dtype=np.int64)
+        self.finished: list[EpisodeRecord] = []
+
+    # --------------------------------------------------------------------------- SB3 hooks
+    def add(self, obs, next_obs, action, reward, done, infos) -> None:
+        pos = self.pos
+        super().add(obs, next_obs, action, reward, done, infos)
+        r = np.asarray(reward, dtype=np.float64).reshape(self.n_envs)
+        self.raw_rewards[pos] = r
+        if self.revision == "sample":
+            self.has_key[pos] = False  # the slot's previous transition and its key are gone
+        x = np.asarray(obs, dtype=np.float64).reshape(self.n_envs, -1)
+        if self.mode == "state_action":
+            x = np.concatenate([x, self.env_action(np.asarray(action).reshape(self.n_envs, -1))], axis=1)
+        t = self._ep_len
+        if t.max() == self._ep_r.shape[1]:
+            self._grow()
+        envs = np.arange(self.n_envs)
+        self._ep_x[envs, t] = x
+        self._ep_r[envs, t] = r
+        self._ep_pos[envs, t] = pos
+        self._ep_len += 1
+        for i in np.flatnonzero(np.asarray(done).reshape(self.n_envs)):
+            self._finish(int(i))
+
+    def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
+        # the global numpy RNG, as SB3 itself uses (seeded by set_random_seed)
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))  # noqa: NPY002
+        if self.optimize_memory_usage:
+            next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
+        else:
+            next_obs = self.next_observations[batch_inds, env_indices, :]
+        rewards = self.rewards[batch_inds, env_indices].astype(np.float64)
+        if self.revision == "sample":
+            keys = self.pattern_keys[batch_inds, env_indices]
+            rewards = rewards + np.where(self.has_key[batch_inds, env_indices], self.necsa.deltas(keys), 0.0)
+        data = (
+            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
+            self.actions[batch_inds, env_indices, :],
+            self._normalize_obs(next_obs, env),
+            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
+            self._normalize_reward(rewards.astype(np.float32).reshape(-1, 1), env),
+        )
+        return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
+
+    # --------------------------------------------------------------------------- NECSA
+    def env_action(self, buffer_action: np.ndarray) -> np.ndarray:
+        """The action sent to the env: SB3 stores Box actions rescaled to [-1, 1] for TD3/DDPG/SAC."""
+        a = np.asarray(buffer_action, dtype=np.float64)
+        return self._act_low + 0.5 * (a + 1.0) * (self._act_high - self._act_low)
+
+    def _grow(self) -> None:
+        self._ep_x = np.concatenate([self._ep_x, np.zeros_like(self._ep_x)], axis=1)
+        self._ep_r = np.concatenate([self._ep_r, np.zeros_like(self._ep_r)], axis=1)
+        self._ep_pos = np.concatenate([self._ep_pos, np.zeros_like(self._ep_pos)], axis=1)
+
+    def _finish(self, env: int) -> None:
+        t = int(self._ep_len[env])
+        self._ep_len[env] = 0
+        x, r, pos = self._ep_x[env, :t], self._ep_r[env, :t], self._ep_pos[env, :t]
+        # only the last buffer_size steps of an episode can still be in the buffer
+        keep = slice(max(0, t - self.buffer_size), t)
+        if self.revision == "episode":
+            rev = self.necsa.process(x, r)
+            self.rewards[pos[keep], env] = rev.revised[keep]
+        else:
+            rev = self.necsa.revise(x, r)
+            self.necsa.add(rev)
+            n = rev.keys.shape[0]
+            self.has_key[pos[keep], env] = False
+            with_key = np.arange(t)[keep]
+            with_key = with_key[with_key < n]
+            self.pattern_keys[pos[with_key], env] = rev.keys[with_key]
+            self.has_key[pos[with_key], env] = True
+        self.finished.append(
+            EpisodeRecord(
+                env=env,
+                length=t,
+                raw_return=rev.episode_return,
+                revised_return=float(rev.revised.sum()),
+                patterns=len(self.necsa.memory),
+                mean_score=self.necsa.memory.mean_score,
+                hit_rate=rev.hit_rate,
+                mean_abs_delta=rev.mean_abs_delta,
+            )
+        )
+
+    def pop_finished(self) -> list[EpisodeRecord]:
+        """The episodes finished since the last call (for logging)."""
+        out, self.finished = self.finished, []
+        return out

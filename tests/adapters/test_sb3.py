@@ -1,0 +1,154 @@
+"""The SB3 replay buffer against the core (SPEC section 7: episode and sample modes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from necsa import Necsa
+from necsa.adapters.sb3 import NecsaReplayBuffer
+
+OBS, ACT = 3, 2
+obs_space = spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
+act_space = spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0], np.float32))
+
+
+def make_core():
+    low = np.r_[-np.ones(OBS), act_space.low]
+    high = np.r_[np.ones(OBS), act_space.high]
+    return Necsa(low, high, grid=2, order=2, epsilon=1.0)
+
+
+def feed(buf, steps, n_envs, seed=0, p_done=0.08):
+    """Feed random transitions; return per env the list of finished episodes
+    (x, raw rewards, buffer positions)."""
+    rng = np.random.default_rng(seed)
+    open_eps = [([], [], []) for _ in range(n_envs)]
+    done_eps = []
+    for _ in range(steps):
+        obs = rng.uniform(-1.2, 1.2, (n_envs, OBS)).astype(np.float32)
+        a = rng.uniform(-1, 1, (n_envs, ACT)).astype(np.float32)  # SB3's rescaled action
+        r = rng.normal(size=n_envs).astype(np.float32)
+        done = rng.random(n_envs) < p_done
+        pos = buf.pos
+        buf.add(obs, obs, a, r, done, [{} for _ in range(n_envs)])
+        for i in range(n_envs):
+            env_a = buf.env_action(a[i])
+            open_eps[i][0].append(np.r_[obs[i].astype(np.float64), env_a])
+            open_eps[i][1].append(float(r[i]))
+            open_eps[i][2].append(pos)
+            if done[i]:
+                done_eps.append((i, *map(np.array, open_eps[i])))
+                open_eps[i] = ([], [], [])
+    return done_eps
+
+
+@pytest.mark.parametrize("n_envs", [1, 3])
+def test_episode_mode_writes_revised_rewards_with_wraparound(n_envs):
+    buf = NecsaReplayBuffer(60, obs_space, act_space, "cpu", n_envs=n_envs, necsa=make_core(), revision="episode")
+    size = buf.buffer_size  # SB3 splits the capacity between the envs
+    episodes = feed(buf, 400, n_envs)
+    assert buf.full  # the buffer wrapped around several times
+    # what each slot must hold: the revised reward if the last transition written there belongs to a
+    # finished episode, its raw reward otherwise (a still open episode)
+    ref = make_core()
+    expected = buf.raw_rewards.astype(np.float64).copy()
+    write_order = {}  # (slot, env) -> (global step index, value)
+    step_of = {}
+    for env, x, r, pos in episodes:
+        revised = ref.process_episode(x, r.astype(np.float32).astype(np.float64))
+        for p, v in zip(pos, revised, strict=True):
+            step_of.setdefault((p, env), []).append(v)
+    for (p, env), values in step_of.items():
+        write_order[(p, env)] = values[-1]
+    n_open = [0] * n_envs  # steps of each env's open episode overwrite the newest slots
+    for env in range(n_envs):
+        n_open[env] = int(buf._ep_len[env])
+    last_pos = (buf.pos - 1) % size
+    for (p, env), v in write_order.items():
+        age = (last_pos - p) % size  # 0 for the newest slot
+        if age >= n_open[env]:
+            expected[p, env] = v
+    np.testing.assert_allclose(buf.rewards, expected.astype(np.float32), atol=1e-6)
+    assert len(buf.necsa.memory) == len(ref.memory) > 0
+    assert (buf.rewards != buf.raw_rewards).sum() >= 5 * n_envs
+    assert len(buf.pop_finished()) == len(episodes) and buf.finished == []
+
+
+def test_episode_mode_exact_slots_of_the_last_episode():
+    buf = NecsaReplayBuffer(50, obs_space, act_space, "cpu", n_envs=1, necsa=make_core(), revision="episode")
+    episodes = feed(buf, 300, 1, seed=3, p_done=0.1)
+    ref = make_core()
+    for _, x, r, _ in episodes:
+        revised = ref.process_episode(x, r.astype(np.float32).astype(np.float64))
+    env, x, r, pos = episodes[-1]
+    # slots written after the last finished episode belong to the open one: compare the others
+    np.testing.assert_allclose(buf.rewards[pos[-50:], 0], revised[-50:].astype(np.float32), atol=1e-6)
+    np.testing.assert_array_equal(buf.raw_rewards[pos[-50:], 0], r[-50:].astype(np.float32))
+
+
+def test_sample_mode_sampled_rewards_match_core_lookup():
+    buf = NecsaReplayBuffer(160, obs_space, act_space, "cpu", n_envs=2, necsa=make_core(), revision="sample")
+    episodes = feed(buf, 500, 2, seed=1)
+    assert (buf.rewards == buf.raw_rewards).all()  # the buffer keeps raw rewards
+    core = make_core()
+    keys = {}
+    for env, x, r, pos in episodes:
+        k = core.keys(x)
+        core.process_episode(x, r.astype(np.float32).astype(np.float64))
+        for t, p in enumerate(pos):
+            keys[(p, env)] = k[t] if t < len(k) else None
+    np.random.seed(0)  # noqa: NPY002 (the buffer draws env indices as SB3 does)
+    inds = np.arange(80)
+    s = buf._get_samples(inds)
+    np.random.seed(0)  # noqa: NPY002 (the buffer draws env indices as SB3 does)
+    envs = np.random.randint(0, 2, size=80)  # noqa: NPY002
+    got = s.rewards.numpy().reshape(-1)
+    n_revised = 0
+    for j, (p, e) in enumerate(zip(inds, envs, strict=True)):
+        raw = buf.raw_rewards[p, e]
+        if buf.has_key[p, e]:
+            assert buf.pattern_keys[p, e] == keys[(p, e)]
+            want = raw + core.deltas(np.array([keys[(p, e)]], dtype=np.uint64))[0]
+            n_revised += want != raw
+        else:
+            want = raw
+        assert got[j] == pytest.approx(want, abs=1e-5)
+    assert n_revised > 10
+    assert isinstance(s.rewards, torch.Tensor)
+
+
+def test_width_mismatch_is_a_clear_error():
+    with pytest.raises(ValueError, match="takes vectors of width 5, but mode 'state' gives 3"):
+        NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(), mode="state")
+    with pytest.raises(ValueError, match="revision must be"):
+        NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(), revision="later")
+
+
+def test_td3_trains_with_the_buffer():
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+
+    env = gym.make("InvertedPendulum-v5")
+    low = np.r_[-10 * np.ones(4), env.action_space.low]
+    core = Necsa(low, -low, grid=10, order=3, epsilon=1.0)
+    model = TD3(
+        "MlpPolicy",
+        env,
+        learning_starts=300,
+        batch_size=64,
+        policy_kwargs=dict(net_arch=[32, 32]),
+        replay_buffer_class=NecsaReplayBuffer,
+        replay_buffer_kwargs=dict(necsa=core, revision="episode"),
+        seed=0,
+        device="cpu",
+    )
+    model.learn(1500)
+    buf = model.replay_buffer
+    assert core.memory.n_episodes == len(buf.finished) > 10
+    assert len(core.memory) > 0
+    n = buf.pos
+    assert (buf.rewards[:n] != buf.raw_rewards[:n]).any()
+    assert set(np.unique(buf.raw_rewards[:n, 0]).tolist()) <= {0.0, 1.0}  # raw pendulum rewards stay raw
