@@ -69,6 +69,36 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train NECSA-TD3/DDPG (or the plain baseline with --no-necsa) on a MuJoCo task."""
+    import dataclasses
+    import tomllib
+
+    from necsa.experiments.train import TrainConfig, train
+
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    values: dict = {}
+    if args.config:
+        with open(args.config, "rb") as f:
+            values.update(tomllib.load(f))
+        unknown = sorted(set(values) - fields)
+        if unknown:
+            raise ValueError(
+                f"{args.config}: unknown settings {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
+            )
+    for name in fields:
+        v = getattr(args, name, None)
+        if v is not None:
+            values[name] = v
+    if "env" not in values:
+        raise ValueError("give --env (for example --env Hopper-v5) or env = ... in the config file")
+    if "hidden_sizes" in values:
+        values["hidden_sizes"] = tuple(values["hidden_sizes"])
+    run_dir = train(TrainConfig(**values))
+    print(f"run written to {run_dir}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="necsa", description="NECSA: Neural Episodic Control with State Abstraction")
     p.add_argument("--version", action="version", version=f"necsa {__version__}")
@@ -82,6 +112,32 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--save", default=None, help="write the core (config and memory) to this .npz file")
     d.set_defaults(func=cmd_demo)
+
+    t = sub.add_parser("train", help=cmd_train.__doc__, description=cmd_train.__doc__)
+    t.add_argument("--config", help="a TOML file with the same settings (flags override it)")
+    t.add_argument("--env", help="Gymnasium task, e.g. Hopper-v5")
+    t.add_argument("--algo", choices=["td3", "ddpg"])
+    t.add_argument("--seed", type=int)
+    t.add_argument("--steps", type=int, help="env steps (default 100000)")
+    t.add_argument("--out", help="run directory (default runs/ENV-ALGO-SEED)")
+    t.add_argument("--no-necsa", dest="necsa", action="store_const", const=False, help="the plain baseline")
+    t.add_argument("--preset", help="authors (default: the authors' effective values) or paper")
+    t.add_argument("--grid", type=int)
+    t.add_argument("--order", type=int)
+    t.add_argument("--epsilon", type=float)
+    t.add_argument("--mode", choices=["state_action", "state"])
+    t.add_argument("--revision", choices=["episode", "sample"])
+    t.add_argument("--projection-dim", dest="projection_dim", type=int)
+    t.add_argument("--bounds", type=float, help="grid observations in [-B, B] (overrides the preset)")
+    t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")
+    t.add_argument("--eval-episodes", dest="eval_episodes", type=int, help="default 10")
+    t.add_argument("--learning-starts", dest="learning_starts", type=int, help="random steps first (default 10000)")
+    t.add_argument("--batch-size", dest="batch_size", type=int)
+    t.add_argument("--buffer-size", dest="buffer_size", type=int)
+    t.add_argument("--hidden-sizes", dest="hidden_sizes", type=int, nargs="+", help="default 256 256")
+    t.add_argument("--threads", type=int, help="torch threads (default 1)")
+    t.add_argument("--quiet", action="store_const", const=True, help="no progress bar")
+    t.set_defaults(func=cmd_train)
     return p
 
 

@@ -1,0 +1,73 @@
+"""Per-task NECSA settings for the paper's MuJoCo tasks, with their sources (SPEC section 8).
+
+``authors`` (the default) are the effective values of the authors' code (lizhuo-1994/NECSA,
+``scripts/*``), with their hidden factor 10 folded into epsilon (SPEC section 6). ``paper`` are the
+values stated in the paper's text. Tasks are the Gymnasium v5 versions of the authors' v2/v3 tasks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["TaskPreset", "PRESETS", "get_preset"]
+
+
+@dataclass(frozen=True)
+class TaskPreset:
+    grid: int
+    obs_bound: float  # observations bounded by +-obs_bound on every dimension
+    projection_dim: int | None
+    epsilon: tuple[float, float, float]  # effective epsilon for order m = 1, 2, 3
+    source: str
+
+    def epsilon_for(self, order: int) -> float:
+        return self.epsilon[min(order, 3) - 1]
+
+
+# task -> {"authors": preset, "paper": preset}
+PRESETS: dict[str, dict[str, TaskPreset]] = {
+    "Hopper-v5": {
+        "authors": TaskPreset(5, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, Hopper-v3 (SPEC 8)"),
+        "paper": TaskPreset(10, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=10, eps 0.2 (SPEC 8)"),
+    },
+    "Walker2d-v5": {
+        "authors": TaskPreset(5, 10.0, None, (2.0, 2.0, 2.0), "authors' scripts, Walker2d-v3 (SPEC 8)"),
+        "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+    "HalfCheetah-v5": {
+        "authors": TaskPreset(6, 6.0, None, (2.0, 2.0, 4.0), "authors' scripts, HalfCheetah-v3 (SPEC 8)"),
+        "paper": TaskPreset(5, 6.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+    "Ant-v5": {
+        "authors": TaskPreset(6, 6.0, 24, (0.5, 1.0, 1.0), "authors' scripts, Ant-v3, projection 24 (SPEC 8)"),
+        "paper": TaskPreset(5, 6.0, 24, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+    "Humanoid-v5": {
+        "authors": TaskPreset(6, 6.0, 24, (2.0, 2.0, 3.0), "authors' scripts, Humanoid-v3, projection 24 (SPEC 8)"),
+        "paper": TaskPreset(5, 6.0, 24, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+    "Swimmer-v5": {
+        "authors": TaskPreset(10, 6.0, None, (1.0, 1.0, 1.0), "authors' scripts, Swimmer-v3 (SPEC 8)"),
+        "paper": TaskPreset(10, 6.0, None, (0.15, 0.15, 0.15), "paper text: N=10, eps 0.15 (SPEC 8)"),
+    },
+    "Reacher-v5": {
+        "authors": TaskPreset(10, 6.0, None, (1.0, 1.0, 1.0), "authors' scripts, Reacher-v2 (SPEC 8)"),
+        "paper": TaskPreset(5, 6.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+    "InvertedPendulum-v5": {
+        "authors": TaskPreset(10, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, InvertedPendulum-v2 (SPEC 8)"),
+        "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+    "InvertedDoublePendulum-v5": {
+        "authors": TaskPreset(10, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, InvertedDoublePendulum-v2 (SPEC 8)"),
+        "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
+    },
+}
+
+
+def get_preset(env_id: str, preset: str = "authors") -> TaskPreset | None:
+    """The preset of a task, or ``None`` for a task without one. Unknown preset names are an error."""
+    if preset not in ("authors", "paper"):
+        raise ValueError(f"unknown preset {preset!r}: use 'authors' (default) or 'paper'")
+    table = PRESETS.get(env_id)
+    return None if table is None else table[preset]

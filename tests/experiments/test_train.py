@@ -1,0 +1,119 @@
+"""`necsa train`: short runs on InvertedPendulum-v5 and the checks made before training."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from necsa import Necsa
+from necsa.cli import main
+from necsa.experiments.train import TrainConfig, train
+
+SMALL = dict(
+    env="InvertedPendulum-v5",
+    steps=1200,
+    learning_starts=400,
+    eval_every=400,
+    eval_episodes=2,
+    hidden_sizes=(32, 32),
+    batch_size=64,
+    quiet=True,
+)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_necsa_run_revises_and_logs(tmp_path):
+    run = train(TrainConfig(**SMALL, out=str(tmp_path / "necsa")))
+    evals = read_csv(run / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [400, 800, 1200]
+    eps = read_csv(run / "episodes.csv")
+    assert len(eps) > 10
+    patterns = [int(r["patterns"]) for r in eps]
+    assert patterns == sorted(patterns) and patterns[-1] > patterns[0]  # memory grows
+    assert any(float(r["mean_abs_delta"]) > 0 for r in eps)
+    assert any(float(r["revised_return"]) != float(r["raw_return"]) for r in eps)
+    core = Necsa.load(run / "necsa_memory.npz")
+    assert core.memory.n_episodes == len(eps)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["necsa_core"]["grid"] == 10 and cfg["versions"]["stable_baselines3"]
+    assert (run / "tb").is_dir()
+
+
+def test_baseline_run_revises_nothing(tmp_path):
+    run = train(TrainConfig(**SMALL, necsa=False, out=str(tmp_path / "td3")))
+    eps = read_csv(run / "episodes.csv")
+    assert len(eps) > 10
+    assert all(r["raw_return"] == r["revised_return"] for r in eps)
+    assert not (run / "necsa_memory.npz").exists()
+    assert len(read_csv(run / "eval.csv")) == 3
+
+
+def test_episode_mode_buffer_matches_core(tmp_path):
+    """Train through the library pieces directly and compare the buffer with a replayed core."""
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+
+    from necsa.adapters.sb3 import NecsaReplayBuffer
+    from necsa.experiments.train import build_core
+
+    cfg = TrainConfig(**SMALL)
+    env = gym.make(cfg.env)
+    core = build_core(cfg, env)
+    model = TD3(
+        "MlpPolicy",
+        env,
+        learning_starts=300,
+        batch_size=64,
+        policy_kwargs=dict(net_arch=[32, 32]),
+        replay_buffer_class=NecsaReplayBuffer,
+        replay_buffer_kwargs=dict(necsa=core),
+        seed=0,
+        device="cpu",
+    )
+    model.learn(1000)
+    buf = model.replay_buffer
+    ref = build_core(cfg, env)
+    n = buf.pos - int(buf._ep_len[0])  # slots of finished episodes
+    x = np.concatenate([buf.observations[:n, 0], buf.env_action(buf.actions[:n, 0])], axis=1)
+    ends = np.flatnonzero(buf.dones[:n, 0]) + 1
+    start = 0
+    for end in ends:
+        revised = ref.process_episode(x[start:end], buf.raw_rewards[start:end, 0].astype(np.float64))
+        np.testing.assert_allclose(buf.rewards[start:end, 0], revised.astype(np.float32), atol=1e-6)
+        start = end
+    assert len(ref.memory) == len(core.memory) > 0
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env", "NoSuchEnv-v0"], "unknown env 'NoSuchEnv-v0'"),
+        (["--env", "Hopper-v5", "--preset", "mine"], "unknown preset 'mine'"),
+        (["--env", "Pusher-v5"], "no preset and its observation dimension 0 is unbounded: give --bounds B"),
+        (["--env", "Hopper-v5", "--epsilon", "-1"], "--epsilon must be a finite number >= 0"),
+        (["--env", "Hopper-v5", "--algo", "sac"], "invalid choice"),
+    ],
+)
+def test_bad_settings_fail_before_training(tmp_path, capsys, argv, message):
+    out = tmp_path / "run"
+    try:
+        rc = main(["train", "--quiet", "--steps", "10", "--out", str(out), *argv])
+    except SystemExit as e:  # argparse's own errors
+        rc = e.code
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not (out / "eval.csv").exists()
+
+
+def test_config_file_and_unknown_keys(tmp_path, capsys):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('env = "InvertedPendulum-v5"\nsteps = 10\ngrdi = 5\n')
+    assert main(["train", "--config", str(cfg), "--quiet", "--out", str(tmp_path / "r")]) == 2
+    assert "unknown settings grdi" in capsys.readouterr().err
