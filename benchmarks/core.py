@@ -89,6 +89,16 @@ def traces(n_episodes, length, obs_dim, act_dim, obs_scale, act_high, seed):
         yield x, r
 
 
+def time_lookups(core: Necsa, batches: np.ndarray) -> float:
+    """Microseconds per ``core.deltas`` call over the rows of ``batches`` (after 20 warm-up calls)."""
+    for b in batches[:20]:
+        core.deltas(b)
+    t0 = time.perf_counter()
+    for b in batches:
+        core.deltas(b)
+    return (time.perf_counter() - t0) / len(batches) * 1e6
+
+
 def deep_size(obj, seen=None) -> int:
     seen = set() if seen is None else seen
     if id(obj) in seen:
@@ -129,12 +139,7 @@ def measure_suite(name, obs_dim, act_dim, obs_bound, act_high, grid, order, proj
     known = st.keys[rng.integers(0, st.keys.shape[0], size=(200, 128))]
     unknown = rng.integers(0, 2**63, size=(200, 128)).astype(np.uint64)
     batches = np.concatenate([known, unknown], axis=1)
-    for b in batches[:20]:
-        core.deltas(b)
-    t0 = time.perf_counter()
-    for b in batches:
-        core.deltas(b)
-    lookup_us = (time.perf_counter() - t0) / len(batches) * 1e6
+    lookup_us = time_lookups(core, batches)
     return {
         "suite": name,
         "dims": f"{obs_dim}+{act_dim}" + (f" -> {projection_dim}" if projection_dim else ""),
@@ -163,12 +168,7 @@ def memory_at_one_million(order=3, seed=0):
     n = len(core.memory)
     keys = core.memory.state().keys
     batches = keys[rng.integers(0, n, size=(500, 256))]
-    for b in batches[:20]:
-        core.deltas(b)
-    t0 = time.perf_counter()
-    for b in batches:
-        core.deltas(b)
-    lookup_us = (time.perf_counter() - t0) / len(batches) * 1e6
+    lookup_us = time_lookups(core, batches)
     # the authors' dict of dicts with 1M keys of three joined Hopper-sized cell strings
     cells = rng.integers(0, 5**14, size=(n, order))
     d = {"-".join(map(str, row)): {"sum": float(i), "count": 1} for i, row in enumerate(cells.tolist())}

@@ -125,30 +125,3 @@ def test_width_mismatch_is_a_clear_error():
         NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(), mode="state")
     with pytest.raises(ValueError, match="revision must be"):
         NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(), revision="later")
-
-
-def test_td3_trains_with_the_buffer():
-    import gymnasium as gym
-    from stable_baselines3 import TD3
-
-    env = gym.make("InvertedPendulum-v5")
-    low = np.r_[-10 * np.ones(4), env.action_space.low]
-    core = Necsa(low, -low, grid=10, order=3, epsilon=1.0)
-    model = TD3(
-        "MlpPolicy",
-        env,
-        learning_starts=300,
-        batch_size=64,
-        policy_kwargs=dict(net_arch=[32, 32]),
-        replay_buffer_class=NecsaReplayBuffer,
-        replay_buffer_kwargs=dict(necsa=core, revision="episode"),
-        seed=0,
-        device="cpu",
-    )
-    model.learn(1500)
-    buf = model.replay_buffer
-    assert core.memory.n_episodes == len(buf.finished) > 10
-    assert len(core.memory) > 0
-    n = buf.pos
-    assert (buf.rewards[:n] != buf.raw_rewards[:n]).any()
-    assert set(np.unique(buf.raw_rewards[:n, 0]).tolist()) <= {0.0, 1.0}  # raw pendulum rewards stay raw

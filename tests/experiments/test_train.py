@@ -89,6 +89,8 @@ def test_episode_mode_buffer_matches_core(tmp_path):
         np.testing.assert_allclose(buf.rewards[start:end, 0], revised.astype(np.float32), atol=1e-6)
         start = end
     assert len(ref.memory) == len(core.memory) > 0
+    assert (buf.rewards[:n] != buf.raw_rewards[:n]).any()
+    assert set(np.unique(buf.raw_rewards[:n, 0]).tolist()) <= {0.0, 1.0}  # raw pendulum rewards stay raw
 
 
 @pytest.mark.parametrize(
