@@ -39,6 +39,8 @@ def test_necsa_run_revises_and_logs(tmp_path):
     assert patterns == sorted(patterns) and patterns[-1] > patterns[0]  # memory grows
     assert any(float(r["mean_abs_delta"]) > 0 for r in eps)
     assert any(float(r["revised_return"]) != float(r["raw_return"]) for r in eps)
+    # each row's step is the env step at which its episode ended
+    assert [int(r["step"]) for r in eps] == np.cumsum([int(r["length"]) for r in eps]).tolist()
     core = Necsa.load(run / "necsa_memory.npz")
     assert core.memory.n_episodes == len(eps)
     cfg = json.loads((run / "config.json").read_text())
@@ -51,6 +53,7 @@ def test_baseline_run_revises_nothing(tmp_path):
     eps = read_csv(run / "episodes.csv")
     assert len(eps) > 10
     assert all(r["raw_return"] == r["revised_return"] for r in eps)
+    assert [int(r["step"]) for r in eps] == np.cumsum([int(r["length"]) for r in eps]).tolist()
     assert not (run / "necsa_memory.npz").exists()
     assert len(read_csv(run / "eval.csv")) == 3
 

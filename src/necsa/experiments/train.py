@@ -239,18 +239,22 @@ def train(config: TrainConfig) -> Path:
         state["last_eval"], state["last_eval_step"] = float(r.mean()), step
 
     class Logger(BaseCallback):
+        def _on_rollout_end(self) -> None:
+            # SB3 stores a step's transition after on_step, so NECSA's finished episodes are
+            # collected here, once the rollout (one step with train_freq=1) is in the buffer
+            if core is None:
+                return
+            for rec in self.model.replay_buffer.pop_finished():
+                row = dataclasses.asdict(rec)
+                row["step"] = self.num_timesteps
+                episode_log.write(row)
+                self.logger.record("necsa/patterns", rec.patterns)
+                self.logger.record("necsa/hit_rate", rec.hit_rate)
+                self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
+
         def _on_step(self) -> bool:
             step = self.num_timesteps
-            buf = self.model.replay_buffer
-            if core is not None:
-                for rec in buf.pop_finished():
-                    row = dataclasses.asdict(rec)
-                    row["step"] = step
-                    episode_log.write(row)
-                    self.logger.record("necsa/patterns", rec.patterns)
-                    self.logger.record("necsa/hit_rate", rec.hit_rate)
-                    self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
-            else:
+            if core is None:
                 for info in self.locals.get("infos", []):
                     ep = info.get("episode")
                     if ep is not None:
