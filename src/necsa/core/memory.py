@@ -82,14 +82,17 @@ class _Run:
         self._window = np.arange(window)
         self._dir = np.zeros(1 << bits, np.int32 if n < 2**31 else np.int64)
         np.cumsum(sizes[:-1], out=self._dir[1:])
-        # pad with copies of the last key so that every window stays inside the array
+        # pad with copies of the last key so that every window stays inside the array; the keys
+        # become a view of the padded array, so they are not stored twice
         self._padded = np.concatenate([self.keys, np.full(window, self.keys[-1])])
+        self.keys = self._padded[:n]
 
     def __len__(self) -> int:
         return self.keys.shape[0]
 
     @property
     def nbytes(self) -> int:
+        # with a directory, self.keys is a view of self._padded: count the padded array once
         extra = 0 if self._dir is None else self._dir.nbytes + self._padded.nbytes - self.keys.nbytes
         return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes + extra
 
