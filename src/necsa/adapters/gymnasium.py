@@ -67,8 +67,7 @@ class NecsaRewardWrapper(gym.Wrapper):
         info["necsa_raw_reward"] = float(reward)
         info["necsa_delta"] = delta
         if terminated or truncated:
-            self.last_revision = self.necsa.revise(np.array(self._xs), np.array(self._rs))
-            self.necsa.add(self.last_revision)
+            self.last_revision = self.necsa.process(np.array(self._xs), np.array(self._rs))
             self._xs, self._rs, self._cells = [], [], []
         self._obs = np.asarray(obs, dtype=np.float64).reshape(-1)
         return obs, float(reward) + delta, terminated, truncated, info

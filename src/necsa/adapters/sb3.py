@@ -174,12 +174,10 @@ class NecsaReplayBuffer(ReplayBuffer):
         x, r, pos = self._ep_x[env, :t], self._ep_r[env, :t], self._ep_pos[env, :t]
         # only the last buffer_size steps of an episode can still be in the buffer
         keep = slice(max(0, t - self.buffer_size), t)
+        rev = self.necsa.process(x, r)
         if self.revision == "episode":
-            rev = self.necsa.process(x, r)
             self.rewards[pos[keep], env] = rev.revised[keep]
         else:
-            rev = self.necsa.revise(x, r)
-            self.necsa.add(rev)
             n = rev.keys.shape[0]
             self.has_key[pos[keep], env] = False
             with_key = np.arange(t)[keep]

@@ -92,9 +92,10 @@ class _Run:
 
     @property
     def nbytes(self) -> int:
-        # with a directory, self.keys is a view of self._padded: count the padded array once
-        extra = 0 if self._dir is None else self._dir.nbytes + self._padded.nbytes - self.keys.nbytes
-        return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes + extra
+        if self._dir is None:
+            return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes
+        # self.keys is a view of self._padded: count the padded array, once
+        return self._padded.nbytes + self._dir.nbytes + self.sums.nbytes + self.counts.nbytes
 
     def find(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of ``q`` in this run (always valid indices) and whether each key is present."""
@@ -180,12 +181,17 @@ class EpisodicMemory:
         c[~found] = 1
         return s, c, found
 
-    def _deltas(self, s, c, found, epsilon: float) -> np.ndarray:
+    def _scores(self, s, c, found) -> np.ndarray:
+        """``c_p = clip((A_p - G_min) / (G_max - G_min), 0, 1)``, 0 where absent or with no return range."""
         span = self.return_range
-        if span == 0.0 or not found.any():
+        if span == 0.0:
             return np.zeros(found.shape[0])
-        score = np.clip((s / c - self.g_min) / span, 0.0, 1.0)
-        return np.where(found, epsilon * (score - self.mean_score), 0.0)
+        return np.where(found, np.clip((s / c - self.g_min) / span, 0.0, 1.0), 0.0)
+
+    def _deltas(self, s, c, found, epsilon: float) -> np.ndarray:
+        if self.return_range == 0.0 or not found.any():
+            return np.zeros(found.shape[0])
+        return np.where(found, epsilon * (self._scores(s, c, found) - self.mean_score), 0.0)
 
     def lookup(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Average return ``A_p`` of each key (0 where absent) and whether it is stored."""
@@ -194,12 +200,8 @@ class EpisodicMemory:
 
     def scores(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Reward confidence scores ``c_p`` in [0, 1] (0 where absent) and whether each key is stored."""
-        avg, found = self.lookup(keys)
-        span = self.return_range
-        if span == 0.0:
-            return np.zeros_like(avg), found
-        c = np.clip((avg - self.g_min) / span, 0.0, 1.0)
-        return np.where(found, c, 0.0), found
+        s, c, found = self._gather(self._locate(np.asarray(keys, dtype=np.uint64)))
+        return self._scores(s, c, found), found
 
     def deltas(self, keys: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
         """Reward deltas ``epsilon * (c_p - c_bar)`` (0 for absent keys) and the found mask."""
