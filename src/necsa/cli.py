@@ -74,9 +74,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
     import tomllib
 
-    from necsa.experiments.train import TrainConfig, train
+    from necsa.experiments.train import TrainConfig, resume, train
 
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    if args.resume:
+        given = {name: getattr(args, name) for name in fields if getattr(args, name, None) is not None}
+        if args.config:
+            raise ValueError("--resume takes the settings recorded in the run directory: drop --config")
+        run_dir = resume(args.resume, **given)
+        print(f"run written to {run_dir}")
+        return 0
     values: dict = {}
     if args.config:
         with open(args.config, "rb") as f:
@@ -135,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", dest="batch_size", type=int)
     t.add_argument("--buffer-size", dest="buffer_size", type=int)
     t.add_argument("--hidden-sizes", dest="hidden_sizes", type=int, nargs="+", help="default 256 256")
+    t.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, help="default 10000, 0: none")
+    t.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run from its last checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default 1)")
     t.add_argument("--quiet", action="store_const", const=True, help="no progress bar")
     t.set_defaults(func=cmd_train)

@@ -122,3 +122,71 @@ def test_config_file_and_unknown_keys(tmp_path, capsys):
     cfg.write_text('env = "InvertedPendulum-v5"\nsteps = 10\ngrdi = 5\n')
     assert main(["train", "--config", str(cfg), "--quiet", "--out", str(tmp_path / "r")]) == 2
     assert "unknown settings grdi" in capsys.readouterr().err
+
+
+def _same_policy(a, b):
+    import torch
+
+    pa, pb = torch.load(a, weights_only=True), torch.load(b, weights_only=True)
+    return pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+@pytest.mark.parametrize("necsa, revision", [(True, "episode"), (True, "sample"), (False, "episode")])
+def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
+    """Kill a run with SIGKILL after its first checkpoint, resume it: same logs, same final policy."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    settings = dict(SMALL, steps=2000, checkpoint_every=500, necsa=necsa, revision=revision)
+    whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
+    assert not (whole / "checkpoints").exists()  # a finished run keeps no checkpoints
+
+    killed = tmp_path / "killed"
+    argv = ["train", "--out", str(killed)] + [
+        f"--{k.replace('_', '-')}={v}" for k, v in settings.items() if k not in ("hidden_sizes", "quiet", "necsa")
+    ]
+    argv += ["--quiet", "--hidden-sizes", "32", "32"] + ([] if necsa else ["--no-necsa"])
+    proc = subprocess.Popen([sys.executable, "-m", "necsa.cli", *argv])
+    deadline = time.monotonic() + 120
+    while not list((killed / "checkpoints").glob("step-*/state.json")) and time.monotonic() < deadline:
+        assert proc.poll() is None, "the run ended before its first checkpoint"
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "summary.json").exists(), "the run finished before it was killed"
+
+    assert main(["train", "--resume", str(killed), "--quiet"]) == 0
+    for name in ("eval.csv", "episodes.csv"):
+        assert (killed / name).read_text() == (whole / name).read_text(), name
+    assert _same_policy(killed / "policy.pt", whole / "policy.pt")
+    if necsa:
+        a, b = Necsa.load(killed / "necsa_memory.npz"), Necsa.load(whole / "necsa_memory.npz")
+        assert np.array_equal(a.memory.state().keys, b.memory.state().keys)
+        assert np.array_equal(a.memory.state().sums, b.memory.state().sums)
+    summary = json.loads((killed / "summary.json").read_text())
+    assert summary["resumed_at"] and summary["resumed_at"][0] % 500 == 0
+    assert main(["train", "--resume", str(killed)]) == 2  # finished: nothing to resume
+
+
+def test_resume_refuses_new_settings(tmp_path, capsys):
+    run = train(TrainConfig(**dict(SMALL, steps=100, learning_starts=50, eval_every=50), out=str(tmp_path / "r")))
+    (run / "summary.json").unlink()
+    assert main(["train", "--resume", str(run), "--grid", "4"]) == 2
+    assert "grid cannot change" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+
+
+def test_half_written_checkpoints_are_ignored(tmp_path):
+    from necsa.experiments.checkpoint import latest_checkpoint
+
+    root = tmp_path / "checkpoints"
+    (root / ".tmp-abc").mkdir(parents=True)  # a write killed before its rename
+    (root / "step-000000500").mkdir()  # no state.json: not complete
+    assert latest_checkpoint(tmp_path) is None
+    (root / "step-000000500" / "state.json").write_text("{}")
+    (root / "step-000001000").mkdir()
+    assert latest_checkpoint(tmp_path) == root / "step-000000500"

@@ -197,6 +197,31 @@ class NecsaReplayBuffer(ReplayBuffer):
             )
         )
 
+    # --------------------------------------------------------------------------- checkpoints
+    @property
+    def checkpoint_fields(self) -> tuple[str, ...]:
+        """Per-slot arrays that a checkpoint saves beside SB3's own (see ``necsa.experiments.checkpoint``)."""
+        return ("raw_rewards", "pattern_keys", "has_key") if self.revision == "sample" else ("raw_rewards",)
+
+    def checkpoint_extra(self) -> dict[str, np.ndarray]:
+        """The open episodes, which are revised when they end after a resume."""
+        t = int(self._ep_len.max())
+        return {
+            "extra/ep_x": self._ep_x[:, :t],
+            "extra/ep_r": self._ep_r[:, :t],
+            "extra/ep_pos": self._ep_pos[:, :t],
+            "extra/ep_len": self._ep_len,
+        }
+
+    def restore_extra(self, arrays: dict[str, np.ndarray]) -> None:
+        t = arrays["extra/ep_r"].shape[1]
+        while self._ep_r.shape[1] < t:
+            self._grow()
+        self._ep_x[:, :t] = arrays["extra/ep_x"]
+        self._ep_r[:, :t] = arrays["extra/ep_r"]
+        self._ep_pos[:, :t] = arrays["extra/ep_pos"]
+        self._ep_len[:] = arrays["extra/ep_len"]
+
     def pop_finished(self) -> list[EpisodeRecord]:
         """The episodes finished since the last call (for logging)."""
         out, self.finished = self.finished, []

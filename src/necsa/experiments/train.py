@@ -1,8 +1,12 @@
 """One training run: NECSA-TD3/DDPG or the plain TD3/DDPG baseline on a Gymnasium MuJoCo task.
 
-Read top to bottom: settings -> the NECSA core -> the SB3 model -> a callback that logs episodes
-and evaluates -> the run directory (``config.json``, ``eval.csv``, ``episodes.csv``, TensorBoard
-logs, the final model and NECSA memory).
+Read top to bottom: settings -> the NECSA core -> the SB3 model -> a callback that logs episodes,
+evaluates and checkpoints -> the run directory (``config.json``, ``eval.csv``, ``episodes.csv``,
+TensorBoard logs, ``checkpoints/``, the final model and NECSA memory, ``summary.json`` once done).
+
+:func:`resume` continues a stopped or killed run from its last checkpoint: the CSV logs are cut
+back to the rows written before that checkpoint, so the finished run's logs are the same as those of
+a run that was never stopped (the training itself continues bit for bit on the same machine).
 """
 
 from __future__ import annotations
@@ -11,7 +15,9 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import platform
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +27,10 @@ import numpy as np
 from necsa import Necsa, __version__
 from necsa.experiments.presets import get_preset
 
-__all__ = ["TrainConfig", "train", "build_core"]
+__all__ = ["TrainConfig", "train", "resume", "build_core", "load_config"]
+
+# settings that may change when a run is resumed (they do not change what is computed)
+RESUME_OVERRIDES = ("quiet", "threads")
 
 EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
 EPISODE_COLUMNS = [
@@ -68,6 +77,7 @@ class TrainConfig:
     gamma: float = 0.99
     tau: float = 0.005
     exploration_noise: float = 0.1
+    checkpoint_every: int = 10_000
     threads: int = 1
     quiet: bool = False
 
@@ -79,6 +89,8 @@ class TrainConfig:
             raise ValueError(f"--steps must be >= 1, got {self.steps}")
         if self.eval_every < 1 or self.eval_episodes < 1:
             raise ValueError("--eval-every and --eval-episodes must be >= 1")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {self.checkpoint_every}")
         if self.mode not in ("state_action", "state"):
             raise ValueError(f"--mode must be state_action or state, got {self.mode!r}")
         if self.revision not in ("episode", "sample"):
@@ -173,8 +185,69 @@ def _versions() -> dict:
     }
 
 
+def load_config(run_dir: str | os.PathLike) -> TrainConfig:
+    """The :class:`TrainConfig` recorded in a run directory's ``config.json``."""
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise ValueError(f"{run_dir} is not a run directory (no config.json)")
+    record = json.loads(path.read_text())
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    values = {k: v for k, v in record.items() if k in fields}
+    values["hidden_sizes"] = tuple(values.get("hidden_sizes", (256, 256)))
+    return TrainConfig(**values)
+
+
+def is_finished(run_dir: str | os.PathLike) -> bool:
+    """Whether a run directory holds a finished run (``summary.json`` is written last)."""
+    return (Path(run_dir) / "summary.json").exists()
+
+
 def train(config: TrainConfig) -> Path:
-    """Train one run and return its directory."""
+    """Train one run into a new run directory and return it."""
+    config.validate()
+    if (config.run_dir / "eval.csv").exists():
+        raise ValueError(
+            f"{config.run_dir} already holds a run: choose another --out, remove it, "
+            f"or continue it with --resume {config.run_dir}"
+        )
+    return _run(config, resume=False)
+
+
+def resume(run_dir: str | os.PathLike, **overrides) -> Path:
+    """Continue a stopped or killed run from its last checkpoint (from the start if it has none).
+
+    ``overrides`` may set only :data:`RESUME_OVERRIDES` (``quiet``, ``threads``).
+    """
+    bad = sorted(set(overrides) - set(RESUME_OVERRIDES))
+    if bad:
+        raise ValueError(
+            f"--resume continues a run with its recorded settings; {', '.join(bad)} cannot change "
+            f"(only {', '.join(RESUME_OVERRIDES)} can): start a new run instead"
+        )
+    config = load_config(run_dir)
+    config.out = str(run_dir)
+    for k, v in overrides.items():
+        setattr(config, k, v)
+    config.validate()
+    if is_finished(run_dir):
+        raise ValueError(f"{run_dir} is finished (summary.json exists): nothing to resume")
+    return _run(config, resume=True)
+
+
+def _truncate_csv(path: Path, rows: int) -> None:
+    """Keep the header and the first ``rows`` rows (atomically)."""
+    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+    tmp = path.with_suffix(".csv.tmp")
+    tmp.write_text("".join(lines[: rows + 1]))
+    os.replace(tmp, path)
+
+
+def _count_rows(path: Path) -> int:
+    with path.open() as f:
+        return sum(1 for _ in f) - 1
+
+
+def _run(config: TrainConfig, resume: bool) -> Path:
     import torch
     from stable_baselines3 import DDPG, TD3
     from stable_baselines3.common.callbacks import BaseCallback
@@ -184,20 +257,26 @@ def train(config: TrainConfig) -> Path:
     from tqdm import tqdm
 
     from necsa.adapters.sb3 import NecsaReplayBuffer
+    from necsa.experiments.checkpoint import check_env_savable, latest_checkpoint, load_checkpoint, save_checkpoint
 
-    config.validate()
     torch.set_num_threads(config.threads)
     env = Monitor(make_env(config.env))
     eval_env = Monitor(make_env(config.env))
+    if config.checkpoint_every:
+        check_env_savable(env)
     core = build_core(config, env) if config.necsa else None
     run_dir = config.run_dir
-    if (run_dir / "eval.csv").exists():
-        raise ValueError(f"{run_dir} already holds a run: choose another --out or remove it")
+    checkpoint = latest_checkpoint(run_dir) if resume else None
+    if resume and checkpoint is None:
+        print(f"{run_dir} has no checkpoint yet: starting it again from step 0", flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
-    record = dataclasses.asdict(config)
-    record["necsa_core"] = core.config.to_dict() if core else None
-    record["versions"] = _versions()
-    (run_dir / "config.json").write_text(json.dumps(record, indent=2))
+    if checkpoint is None:
+        record = dataclasses.asdict(config)
+        record["necsa_core"] = core.config.to_dict() if core else None
+        record["versions"] = _versions()
+        (run_dir / "config.json").write_text(json.dumps(record, indent=2))
+        for name in ("eval.csv", "episodes.csv"):
+            (run_dir / name).unlink(missing_ok=True)
 
     n_act = int(np.prod(env.action_space.shape))
     kwargs = dict(
@@ -224,10 +303,24 @@ def train(config: TrainConfig) -> Path:
     else:
         model = DDPG("MlpPolicy", env, **kwargs)
     eval_env.reset(seed=config.seed + 10_000)
+    state = {"last_eval": float("nan"), "last_eval_step": -1, "wall_seconds": 0.0, "resumed_at": []}
+    if checkpoint is not None:
+        state.update(load_checkpoint(checkpoint, model, env, eval_env, core))
+        state["resumed_at"] = [*state["resumed_at"], model.num_timesteps]
+        _truncate_csv(run_dir / "eval.csv", state.pop("eval_rows"))
+        _truncate_csv(run_dir / "episodes.csv", state.pop("episode_rows"))
     eval_log = _CsvLog(run_dir / "eval.csv", EVAL_COLUMNS)
     episode_log = _CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
-    bar = tqdm(total=config.steps, disable=config.quiet, unit="step", dynamic_ncols=True, desc=run_dir.name)
-    state = {"last_eval": float("nan"), "last_eval_step": -1}
+    start_step = model.num_timesteps
+    bar = tqdm(
+        total=config.steps,
+        initial=start_step,
+        disable=config.quiet,
+        unit="step",
+        dynamic_ncols=True,
+        desc=run_dir.name,
+    )
+    t0 = time.perf_counter()
 
     def evaluate(step: int) -> None:
         returns, _ = evaluate_policy(
@@ -239,18 +332,29 @@ def train(config: TrainConfig) -> Path:
         state["last_eval"], state["last_eval_step"] = float(r.mean()), step
 
     class Logger(BaseCallback):
+        def _on_training_start(self) -> None:
+            # a checkpoint is taken before its step's gradient update: do that update first
+            if checkpoint is not None and self.model.num_timesteps > self.model.learning_starts:
+                self.model.train(batch_size=self.model.batch_size, gradient_steps=1)
+
         def _on_rollout_end(self) -> None:
             # SB3 stores a step's transition after on_step, so NECSA's finished episodes are
             # collected here, once the rollout (one step with train_freq=1) is in the buffer
-            if core is None:
-                return
-            for rec in self.model.replay_buffer.pop_finished():
-                row = dataclasses.asdict(rec)
-                row["step"] = self.num_timesteps
-                episode_log.write(row)
-                self.logger.record("necsa/patterns", rec.patterns)
-                self.logger.record("necsa/hit_rate", rec.hit_rate)
-                self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
+            step = self.num_timesteps
+            if core is not None:
+                for rec in self.model.replay_buffer.pop_finished():
+                    row = dataclasses.asdict(rec)
+                    row["step"] = step
+                    episode_log.write(row)
+                    self.logger.record("necsa/patterns", rec.patterns)
+                    self.logger.record("necsa/hit_rate", rec.hit_rate)
+                    self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
+            if config.checkpoint_every and step % config.checkpoint_every == 0 and step < config.steps:
+                extra = dict(state)
+                extra["wall_seconds"] += time.perf_counter() - t0
+                extra["eval_rows"] = _count_rows(run_dir / "eval.csv")
+                extra["episode_rows"] = _count_rows(run_dir / "episodes.csv")
+                save_checkpoint(run_dir, self.model, env, eval_env, core, extra)
 
         def _on_step(self) -> bool:
             step = self.num_timesteps
@@ -281,9 +385,14 @@ def train(config: TrainConfig) -> Path:
                 bar.set_postfix(post, refresh=False)
             return True
 
-    t0 = time.perf_counter()
     try:
-        model.learn(total_timesteps=config.steps, callback=Logger(), tb_log_name="run", progress_bar=False)
+        model.learn(
+            total_timesteps=config.steps - start_step,
+            callback=Logger(),
+            tb_log_name="run",
+            reset_num_timesteps=checkpoint is None,
+            progress_bar=False,
+        )
         if state["last_eval_step"] != config.steps:
             evaluate(config.steps)
     finally:
@@ -296,9 +405,13 @@ def train(config: TrainConfig) -> Path:
         core.save(run_dir / "necsa_memory.npz")
     summary = {
         "steps": config.steps,
-        "wall_seconds": time.perf_counter() - t0,
+        "wall_seconds": state["wall_seconds"] + time.perf_counter() - t0,
         "final_eval_mean": state["last_eval"],
         "patterns": len(core.memory) if core else 0,
+        "resumed_at": state["resumed_at"],
     }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, run_dir / "summary.json")
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
     return run_dir

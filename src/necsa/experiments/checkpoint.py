@@ -1,0 +1,264 @@
+"""Checkpoints of a training run that a killed process can be resumed from, bit for bit.
+
+A checkpoint is taken after an env step has been stored in the replay buffer and before that step's
+gradient update (``on_rollout_end`` with ``train_freq=1``). It holds everything the rest of the run
+depends on, in safe formats (no pickle):
+
+- ``model.pt``: the policy's state dict (actor, critic and their targets), the optimizers and the
+  torch RNG state, read back with ``torch.load(weights_only=True)``;
+- ``buffer.npz``: the filled part of the replay buffer, NECSA's raw rewards, pattern keys and open
+  episodes included;
+- ``necsa_memory.npz``: the NECSA core's memory (``Necsa.save``);
+- ``state.json``: counters, the numpy / Python / action-space RNG states, the training and
+  evaluation envs' state (MuJoCo physics through ``mj_getState``, time limit, Monitor), and the
+  run's own bookkeeping (rows of the CSV logs, last evaluation, wall time).
+
+Each checkpoint is written into a temporary directory, files fsynced, then renamed to
+``checkpoints/step-NNNNNNNNN``: a process killed while writing leaves only a temporary directory,
+which is ignored and cleaned up. The previous checkpoint is removed once the new one is in place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "CHECKPOINT_VERSION"]
+
+CHECKPOINT_VERSION = 1
+_BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+# ----------------------------------------------------------------------------------------- envs
+def _layers(env) -> list:
+    """The wrapper chain of a Gymnasium env, outermost first, the base env last."""
+    out = [env]
+    while hasattr(out[-1], "env"):
+        out.append(out[-1].env)
+    return out
+
+
+def _is_mujoco(base) -> bool:
+    return hasattr(base, "model") and hasattr(base, "data") and type(base.data).__module__.startswith("mujoco")
+
+
+def check_env_savable(env) -> None:
+    """Raise a ValueError naming the fix when this env's state cannot go into a checkpoint."""
+    base = _layers(env)[-1]
+    if not (_is_mujoco(base) or isinstance(getattr(base, "state", None), np.ndarray)):
+        raise ValueError(
+            f"checkpoints need an env whose state can be saved (MuJoCo or classic control), "
+            f"not {type(base).__name__}: pass --checkpoint-every 0"
+        )
+
+
+def env_state(env) -> dict[str, Any]:
+    """A JSON-able snapshot of a Gymnasium env (MuJoCo physics or a classic-control ``state``)."""
+    import mujoco
+
+    layers = _layers(env)
+    base = layers[-1]
+    out: dict[str, Any] = {"np_random": _bitgen_state(base.np_random)}
+    if _is_mujoco(base):
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        s = np.empty(mujoco.mj_stateSize(base.model, spec))
+        mujoco.mj_getState(base.model, base.data, s, spec)
+        out["mujoco"] = s.tolist()
+    else:
+        out["state"] = np.asarray(base.state, dtype=np.float64).tolist()
+    for layer in layers[:-1]:
+        if hasattr(layer, "_elapsed_steps"):
+            out["elapsed_steps"] = layer._elapsed_steps
+        if type(layer).__name__ == "Monitor":
+            out["monitor"] = {"rewards": list(map(float, layer.rewards)), "total_steps": layer.total_steps}
+    return out
+
+
+def set_env_state(env, state: dict[str, Any]) -> None:
+    """Restore :func:`env_state` into an env that has been reset once (so its wrappers allow steps)."""
+    import mujoco
+
+    layers = _layers(env)
+    base = layers[-1]
+    base.np_random.bit_generator.state = state["np_random"]
+    if "mujoco" in state:
+        mujoco.mj_setState(base.model, base.data, np.asarray(state["mujoco"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+    else:
+        base.state = np.asarray(state["state"], dtype=base.state.dtype)
+    for layer in layers[:-1]:
+        if hasattr(layer, "_elapsed_steps") and "elapsed_steps" in state:
+            layer._elapsed_steps = state["elapsed_steps"]
+        if type(layer).__name__ == "Monitor" and "monitor" in state:
+            layer.rewards = list(state["monitor"]["rewards"])
+            layer.total_steps = state["monitor"]["total_steps"]
+            layer.needs_reset = False
+
+
+def _bitgen_state(gen: np.random.Generator) -> dict:
+    return gen.bit_generator.state
+
+
+# ----------------------------------------------------------------------------------------- RNGs
+def _global_rng_state() -> dict[str, Any]:
+    name, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 (SB3 uses the global RNG)
+    py = random.getstate()
+    return {
+        "numpy": [name, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
+        "python": [py[0], list(py[1]), py[2]],
+    }
+
+
+def _set_global_rng_state(state: dict[str, Any]) -> None:
+    name, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))  # noqa: NPY002
+    v, internal, g = state["python"]
+    random.setstate((v, tuple(internal), g))
+
+
+# ----------------------------------------------------------------------------------------- files
+def _fsync_write(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """The newest complete checkpoint of a run directory, or None."""
+    root = Path(run_dir) / "checkpoints"
+    done = sorted(p for p in root.glob("step-*") if p.is_dir() and (p / "state.json").exists()) if root.is_dir() else []
+    return done[-1] if done else None
+
+
+def _buffer_arrays(buffer) -> dict[str, np.ndarray]:
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    names = [f for f in _BUFFER_FIELDS if getattr(buffer, f, None) is not None]
+    names += list(getattr(buffer, "checkpoint_fields", ()))
+    arrays = {name: getattr(buffer, name)[:n] for name in names}
+    arrays.update(getattr(buffer, "checkpoint_extra", dict)())
+    return arrays
+
+
+def _restore_buffer(buffer, arrays: dict[str, np.ndarray], pos: int, full: bool) -> None:
+    for name, a in arrays.items():
+        if name.startswith("extra/"):
+            continue
+        getattr(buffer, name)[: len(a)] = a
+    buffer.pos, buffer.full = pos, full
+    if hasattr(buffer, "restore_extra"):
+        buffer.restore_extra({k: v for k, v in arrays.items() if k.startswith("extra/")})
+
+
+def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, Any]) -> Path:
+    """Write a checkpoint of ``model`` (an SB3 off-policy algorithm) and its envs; return its directory.
+
+    ``env`` and ``eval_env`` are the Gymnasium envs (not the VecEnv); ``extra`` is the run's own
+    JSON-able bookkeeping, handed back by :func:`load_checkpoint`.
+    """
+    import torch
+
+    root = run_dir / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    step = int(model.num_timesteps)
+    final = root / f"step-{step:09d}"
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
+    try:
+        policy = model.policy
+        torch.save(
+            {
+                "policy": policy.state_dict(),
+                "actor_optimizer": policy.actor.optimizer.state_dict(),
+                "critic_optimizer": policy.critic.optimizer.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+            },
+            tmp / "model.pt",
+        )
+        buf = model.replay_buffer
+        arrays = _buffer_arrays(buf)
+        arrays["last_obs"] = np.asarray(model._last_obs)
+        if model._last_original_obs is not None:
+            arrays["last_original_obs"] = np.asarray(model._last_original_obs)
+        _savez(tmp / "buffer.npz", arrays)
+        if core is not None:
+            core.save(tmp / "necsa_memory.npz")
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "num_timesteps": step,
+            "episode_num": int(model._episode_num),
+            "n_updates": int(model._n_updates),
+            "progress_remaining": float(model._current_progress_remaining),
+            "buffer": {"pos": int(buf.pos), "full": bool(buf.full)},
+            "ep_info_buffer": [{k: float(v) for k, v in info.items()} for info in (model.ep_info_buffer or [])],
+            "rng": _global_rng_state(),
+            "action_space_rng": _bitgen_state(model.action_space.np_random),
+            "env": env_state(env),
+            "eval_env": {"np_random": _bitgen_state(_layers(eval_env)[-1].np_random)},
+            "run": extra,
+        }
+        _fsync_write(tmp / "state.json", json.dumps(state).encode())
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for old in root.iterdir():  # earlier checkpoints and leftovers of killed writes
+        if old != final:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_checkpoint(path: Path, model, env, eval_env, core) -> dict[str, Any]:
+    """Restore a checkpoint into a freshly built model, its envs and core; return the run's bookkeeping.
+
+    The model must be built with the run's settings (same algorithm, networks and buffer); the
+    envs are reset here first so that their wrappers accept steps, then overwritten.
+    """
+    import torch
+
+    state = json.loads((path / "state.json").read_text())
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint version {state.get('version')!r}, this necsa reads {CHECKPOINT_VERSION}")
+    blob = torch.load(path / "model.pt", weights_only=True)
+    policy = model.policy
+    policy.load_state_dict(blob["policy"])
+    policy.actor.optimizer.load_state_dict(blob["actor_optimizer"])
+    policy.critic.optimizer.load_state_dict(blob["critic_optimizer"])
+    with np.load(path / "buffer.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    buf = model.replay_buffer
+    model._last_obs = arrays.pop("last_obs")
+    model._last_original_obs = arrays.pop("last_original_obs", None)
+    model._last_episode_starts = np.zeros(model.n_envs, dtype=bool)
+    _restore_buffer(buf, arrays, state["buffer"]["pos"], state["buffer"]["full"])
+    if core is not None:
+        core.load_memory(path / "necsa_memory.npz")
+    model.num_timesteps = state["num_timesteps"]
+    model._episode_num = state["episode_num"]
+    model._n_updates = state["n_updates"]
+    model._current_progress_remaining = state["progress_remaining"]
+    from collections import deque
+
+    model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
+    model.ep_success_buffer = deque(maxlen=model._stats_window_size)
+    env.reset()
+    set_env_state(env, state["env"])
+    _layers(eval_env)[-1].np_random.bit_generator.state = state["eval_env"]["np_random"]
+    _set_global_rng_state(state["rng"])
+    model.action_space.np_random.bit_generator.state = state["action_space_rng"]
+    torch.set_rng_state(blob["torch_rng"])
+    return state["run"]
