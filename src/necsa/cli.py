@@ -106,6 +106,85 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _on_off(v) -> bool:
+    if isinstance(v, bool):
+        return v
+    if str(v).lower() in ("on", "true", "1"):
+        return True
+    if str(v).lower() in ("off", "false", "0"):
+        return False
+    raise ValueError(f"--necsa takes on and/or off, got {v!r}")
+
+
+SWEEP_FIXED = ("steps", "eval_every", "eval_episodes", "learning_starts", "checkpoint_every")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a grid of training runs (tasks x methods x seeds x settings) locally or on Ray."""
+    import tomllib
+
+    from necsa.experiments.sweep import expand, parse_seeds, parse_setting, run_sweep
+
+    spec: dict = {}
+    if args.file:
+        with open(args.file, "rb") as f:
+            spec = tomllib.load(f)
+        known = {"env", "algo", "necsa", "seeds", "out", "workers", "ray", "set", "fixed", *SWEEP_FIXED}
+        unknown = sorted(set(spec) - known)
+        if unknown:
+            raise ValueError(f"{args.file}: unknown keys {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    envs = args.env or spec.get("env")
+    out = args.out or spec.get("out")
+    if not envs or not out:
+        raise ValueError("give --env (one or more tasks) and --out (the sweep's directory), or a --file with them")
+    envs = [envs] if isinstance(envs, str) else envs
+    grid = {k: v if isinstance(v, list) else [v] for k, v in spec.get("set", {}).items()}
+    for item in args.set or []:
+        name, values = parse_setting(item)
+        grid[name] = values
+    fixed = dict(spec.get("fixed", {}))
+    fixed.update({k: spec[k] for k in SWEEP_FIXED if k in spec})
+    fixed.update({k: getattr(args, k) for k in SWEEP_FIXED if getattr(args, k) is not None})
+    algos = args.algo or spec.get("algo", ["td3"])
+    necsa = [_on_off(v) for v in (args.necsa or spec.get("necsa", ["on", "off"]))]
+    configs = expand(
+        out,
+        envs,
+        algos=[algos] if isinstance(algos, str) else algos,
+        necsa=necsa,
+        seeds=parse_seeds(args.seeds or spec.get("seeds", "0")),
+        grid=grid,
+        **fixed,
+    )
+    if args.dry_run:
+        for c in configs:
+            print(c.out)
+        print(f"{len(configs)} runs")
+        return 0
+    workers = args.workers or spec.get("workers")
+    result = run_sweep(configs, workers=workers, ray_address=args.ray or spec.get("ray"), progress=not args.quiet)
+    print(f"sweep {out}: {result}")
+    for name in result.failed:
+        print(f"  failed: {name} (see {name}/error.txt and log.txt)")
+    return 1 if result.failed else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Tables, learning curves, aggregate statistics and ablation plots from run directories."""
+    from necsa.experiments.report import parse_budgets, write_report
+
+    report = write_report(
+        args.runs,
+        args.out,
+        at=parse_budgets(args.at),
+        normalize=args.normalize,
+        reps=args.reps,
+        include_unfinished=args.include_unfinished,
+    )
+    print(f"{report['runs']} runs -> {args.out}/report.md, report.json and {len(report['figures'])} figures")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="necsa", description="NECSA: Neural Episodic Control with State Abstraction")
     p.add_argument("--version", action="version", version=f"necsa {__version__}")
@@ -147,6 +226,39 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, help="torch threads (default 1)")
     t.add_argument("--quiet", action="store_const", const=True, help="no progress bar")
     t.set_defaults(func=cmd_train)
+
+    w = sub.add_parser("sweep", help=cmd_sweep.__doc__, description=cmd_sweep.__doc__)
+    w.add_argument("--file", help="a TOML sweep file with the same keys ([set] and [fixed] tables); flags override it")
+    w.add_argument("--env", nargs="+", help="tasks, e.g. Hopper-v5 Walker2d-v5")
+    w.add_argument("--algo", nargs="+", choices=["td3", "ddpg"], help="backbones (default td3)")
+    w.add_argument("--necsa", nargs="+", help="on, off or both (default: on off)")
+    w.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default 0)")
+    w.add_argument("--set", action="append", metavar="NAME=V1,V2", help="cross a setting, e.g. --set order=1,2,3")
+    w.add_argument("--steps", type=int)
+    w.add_argument("--eval-every", dest="eval_every", type=int)
+    w.add_argument("--eval-episodes", dest="eval_episodes", type=int)
+    w.add_argument("--learning-starts", dest="learning_starts", type=int)
+    w.add_argument("--checkpoint-every", dest="checkpoint_every", type=int)
+    w.add_argument("--out", help="the sweep's directory: one run directory per run inside it")
+    w.add_argument("--workers", type=int, help="runs at a time (default: the number of cores)")
+    w.add_argument("--ray", metavar="ADDRESS", help="run as Ray tasks: auto, HOST:PORT, or local (a new instance)")
+    w.add_argument("--dry-run", action="store_true", help="list the runs and stop")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(func=cmd_sweep)
+
+    r = sub.add_parser("report", help=cmd_report.__doc__, description=cmd_report.__doc__)
+    r.add_argument("runs", metavar="RUNS_DIR", help="a directory of run directories (searched recursively)")
+    r.add_argument("--out", required=True, help="where report.md, report.json and the PNGs go")
+    r.add_argument("--at", help="budgets for extra columns, e.g. 50k,100k")
+    r.add_argument(
+        "--normalize",
+        choices=["anchors", "runs"],
+        default="anchors",
+        help="reference for normalised scores: TD3 at 1M steps (ANCHORS) or the backbone in these runs",
+    )
+    r.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    r.add_argument("--include-unfinished", action="store_true", help="also read runs without summary.json")
+    r.set_defaults(func=cmd_report)
     return p
 
 

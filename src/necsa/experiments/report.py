@@ -1,0 +1,622 @@
+"""``necsa report``: paper-style tables, learning curves, aggregate statistics and ablations from run directories.
+
+Every directory under the given root that holds ``config.json`` and ``eval.csv`` is a run (a
+``necsa train`` or ``necsa sweep`` run, finished or not: unfinished runs are left out unless
+``include_unfinished``). Runs are grouped by task and *method*: ``NECSA-TD3``, ``TD3``... with the
+settings in which a run differs from the other runs of its kind, e.g. ``NECSA-TD3 (order=1)``.
+
+Per task and method, over seeds (std with ddof=1, 0 for one seed):
+
+- ``max``: the maximum of the seed-averaged curve (the TD3 paper's convention), with the std over
+  seeds at that evaluation;
+- ``final``: each seed's mean of its last 3 evaluations;
+- ``at:B``: each seed's evaluation at step B (the last one at or before B; missing when a run's
+  curve does not reach B);
+- ``auc``: each seed's mean over all its evaluations (area under the curve per step).
+
+Aggregates use rliable (stratified bootstrap, 95% intervals) on the normalised final returns:
+``(score - random) / (reference - random)``; ``random`` is the mean return of the uniformly random
+episodes at the start of the runs (the ``learning_starts`` phase, ``episodes.csv``) and
+``reference`` is TD3 at 1M steps from ``shared/ANCHORS.md`` (``normalize="anchors"``) or the
+backbone's own mean final return in these runs (``normalize="runs"``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Run", "load_runs", "method_labels", "summarize", "write_report", "TD3_REFERENCE"]
+
+# TD3 test return at 1M steps (shared/ANCHORS.md): the TD3 authors' curves (sfujim/TD3, 10 seeds),
+# Humanoid and Swimmer from Tianshou's TD3 benchmark (10 seeds), which the TD3 authors do not report.
+TD3_REFERENCE = {
+    "HalfCheetah": 9567.0,
+    "Hopper": 3391.0,
+    "Walker2d": 4413.0,
+    "Ant": 4243.0,
+    "InvertedPendulum": 1000.0,
+    "InvertedDoublePendulum": 8483.0,
+    "Reacher": -4.2,
+    "Humanoid": 5043.0,
+    "Swimmer": 96.0,
+}
+# settings that do not make two runs different methods
+_NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "checkpoint_every", "eval_episodes"}
+_NECSA_ONLY = {"preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure"}
+ABLATION_KEYS = ("order", "mode", "grid", "epsilon", "revision", "algo", "measure", "projection_dim")
+
+
+@dataclass
+class Run:
+    """One run directory, read."""
+
+    path: Path
+    config: dict[str, Any]
+    steps: np.ndarray  # evaluation steps
+    returns: np.ndarray  # mean evaluation return at each step
+    random_return: float  # mean return of the episodes before learning starts (nan if none)
+    finished: bool
+    label: str = ""
+
+    @property
+    def env(self) -> str:
+        return self.config["env"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    def final(self, last: int = 3) -> float:
+        return float(self.returns[-last:].mean())
+
+    def at(self, budget: int) -> float:
+        if not self.steps.size or self.steps[-1] < budget:
+            return math.nan
+        return float(self.returns[np.searchsorted(self.steps, budget, side="right") - 1])
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list[Run]:
+    """Every run directory under ``root`` (``root`` itself may be one)."""
+    root = Path(root)
+    if not root.exists():
+        raise ValueError(f"{root} does not exist")
+    runs = []
+    for cfg in sorted(root.rglob("config.json")):
+        d = cfg.parent
+        if not (d / "eval.csv").exists():
+            continue
+        finished = (d / "summary.json").exists()
+        if not finished and not include_unfinished:
+            continue
+        rows = _read_csv(d / "eval.csv")
+        if not rows:
+            continue
+        config = json.loads(cfg.read_text())
+        random_return = math.nan
+        if (d / "episodes.csv").exists():
+            starts = int(config.get("learning_starts", 0))
+            g = [float(r["raw_return"]) for r in _read_csv(d / "episodes.csv") if int(r["step"]) <= starts]
+            random_return = float(np.mean(g)) if g else math.nan
+        runs.append(
+            Run(
+                path=d,
+                config=config,
+                steps=np.array([int(r["step"]) for r in rows]),
+                returns=np.array([float(r["mean"]) for r in rows]),
+                random_return=random_return,
+                finished=finished,
+            )
+        )
+    if not runs:
+        raise ValueError(f"no finished runs under {root} (a run directory holds config.json, eval.csv, summary.json)")
+    method_labels(runs)
+    return runs
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if isinstance(v, list | tuple):
+        return "x".join(map(str, v))
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _base(config: dict) -> str:
+    algo = str(config["algo"]).upper()
+    return f"NECSA-{algo}" if config.get("necsa", True) else algo
+
+
+def method_labels(runs: list[Run]) -> None:
+    """Set each run's ``label``: its kind (``NECSA-TD3``, ``TD3``) plus the settings that set it apart.
+
+    A setting that varies among the runs of a kind is shown where it differs from ``necsa train``'s
+    default, or on every run when none of them has the default: ``NECSA-TD3 (order=1)``.
+    """
+    import dataclasses
+
+    from necsa.experiments.train import TrainConfig
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    defaults["hidden_sizes"] = [256, 256]
+    kinds: dict[str, list[Run]] = defaultdict(list)
+    for r in runs:
+        kinds[_base(r.config)].append(r)
+    for kind, group in kinds.items():
+        necsa = group[0].config.get("necsa", True)
+        keys = sorted(
+            {k for r in group for k in r.config}
+            - _NOT_METHOD
+            - {"necsa_core", "versions", "necsa", "algo"}
+            - (set() if necsa else _NECSA_ONLY)
+        )
+        shown = {}
+        for k in keys:
+            values = {json.dumps(r.config.get(k)) for r in group}
+            if len(values) > 1:
+                default = json.dumps(defaults.get(k))
+                shown[k] = default if default in values else None
+        for r in group:
+            diff = [
+                f"{k}={_fmt(r.config.get(k))}"
+                for k, default in shown.items()
+                if default is None or json.dumps(r.config.get(k)) != default
+            ]
+            r.label = f"{kind} ({', '.join(diff)})" if diff else kind
+
+
+def _stat(values: list[float]) -> dict[str, float]:
+    v = np.asarray([x for x in values if math.isfinite(x)], dtype=np.float64)
+    if not v.size:
+        return {"mean": math.nan, "std": math.nan, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0, "n": int(v.size)}
+
+
+def _curves(group: list[Run]) -> tuple[np.ndarray, np.ndarray]:
+    """Steps common to every seed's curve and the (seeds, steps) matrix of returns on them."""
+    common = group[0].steps
+    for r in group[1:]:
+        common = np.intersect1d(common, r.steps)
+    return common, np.stack([r.returns[np.isin(r.steps, common)] for r in group])
+
+
+@dataclass
+class Cell:
+    """One row of the table: a task and a method, over seeds."""
+
+    env: str
+    method: str
+    seeds: list[int]
+    max: dict[str, float]
+    final: dict[str, float]
+    at: dict[str, dict[str, float]]
+    auc: dict[str, float]
+    runs: list[str] = field(default_factory=list)
+
+
+def _groups(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
+    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+    for r in runs:
+        groups[(r.env, r.label)].append(r)
+    return {k: sorted(v, key=lambda r: r.seed) for k, v in sorted(groups.items())}
+
+
+def summarize(runs: list[Run], at: list[int] = ()) -> list[Cell]:
+    """The table's cells, one per task and method."""
+    cells = []
+    for (env, method), group in _groups(runs).items():
+        steps, curves = _curves(group)
+        k = int(np.argmax(curves.mean(axis=0)))
+        cells.append(
+            Cell(
+                env=env,
+                method=method,
+                seeds=[r.seed for r in group],
+                max={**_stat(curves[:, k].tolist()), "step": int(steps[k])},
+                final=_stat([r.final() for r in group]),
+                at={_budget(b): _stat([r.at(b) for r in group]) for b in at},
+                auc=_stat([float(r.returns.mean()) for r in group]),
+                runs=[str(r.path) for r in group],
+            )
+        )
+    return cells
+
+
+def _budget(b: int) -> str:
+    return f"{b // 1000}k" if b % 1000 == 0 else str(b)
+
+
+def parse_budgets(text: str | None) -> list[int]:
+    """``"50k,100k"`` -> [50000, 100000]."""
+    if not text:
+        return []
+    out = []
+    for part in text.split(","):
+        p = part.strip().lower()
+        try:
+            out.append(
+                int(float(p[:-1]) * 1000)
+                if p.endswith("k")
+                else int(float(p[:-1]) * 1e6)
+                if p.endswith("m")
+                else int(p)
+            )
+        except ValueError:
+            raise ValueError(f"--at {text!r}: write budgets like 50k,100k or 50000") from None
+    return out
+
+
+# ----------------------------------------------------------------------------------------- writing
+def _pm(s: dict[str, float]) -> str:
+    if not s["n"]:
+        return "n/a"
+    return f"{s['mean']:.1f} +- {s['std']:.1f}"
+
+
+def markdown_table(cells: list[Cell], at: list[int]) -> str:
+    head = ["task", "method", "seeds", "max of mean curve", "final (last 3)"]
+    head += [f"at {_budget(b)}" for b in at] + ["mean over curve"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in cells:
+        row = [c.env, c.method, str(len(c.seeds)), f"{_pm(c.max)} (at {c.max['step']})", _pm(c.final)]
+        row += [_pm(c.at[_budget(b)]) for b in at] + [_pm(c.auc)]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _bootstrap_band(curves: np.ndarray, reps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95% percentile-bootstrap interval of the mean over seeds at each step (scipy)."""
+    from scipy.stats import bootstrap
+
+    if curves.shape[0] < 2 or np.all(curves == curves[0]):
+        m = curves.mean(axis=0)
+        return m, m
+    res = bootstrap(
+        (curves,), np.mean, axis=0, n_resamples=reps, method="percentile", confidence_level=0.95, random_state=seed
+    )
+    lo, hi = res.confidence_interval
+    return np.nan_to_num(lo, nan=curves.mean(axis=0)), np.nan_to_num(hi, nan=curves.mean(axis=0))
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
+    """One PNG per task: the seed-mean curve of each method with a 95% bootstrap band over seeds."""
+    plt = _plt()
+    paths = []
+    by_env: dict[str, dict[str, list[Run]]] = defaultdict(dict)
+    for (env, method), group in _groups(runs).items():
+        by_env[env][method] = group
+    for env, methods in by_env.items():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for method, group in methods.items():
+            steps, curves = _curves(group)
+            lo, hi = _bootstrap_band(curves, reps)
+            (line,) = ax.plot(steps, curves.mean(axis=0), label=f"{method} (n={len(group)})")
+            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return")
+        ax.set_title(f"{env} (mean over seeds, 95% bootstrap CI)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = out / f"curves_{env}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _task(env: str) -> str:
+    return env.split("/")[-1].split("-")[0]
+
+
+def normalized_scores(runs: list[Run], normalize: str = "anchors") -> tuple[dict[str, np.ndarray], list[str], dict]:
+    """Per method a (runs, tasks) matrix of normalised final returns, on the tasks every method has.
+
+    Each method gets the same number of runs per task (the smallest, seeds in order), as rliable needs.
+    """
+    if normalize not in ("anchors", "runs"):
+        raise ValueError(f"--normalize must be anchors or runs, got {normalize!r}")
+    groups = _groups(runs)
+    methods = sorted({m for _, m in groups})
+    tasks = sorted({e for e, _ in groups})
+    tasks = [e for e in tasks if all((e, m) in groups for m in methods)]
+    refs: dict[str, dict[str, float]] = {}
+    for env in tasks:
+        rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return)]
+        random = float(np.mean(rnd)) if rnd else 0.0
+        if normalize == "anchors":
+            ref = TD3_REFERENCE.get(_task(env))
+            if ref is None:
+                raise ValueError(f"no TD3 reference return for {env}: use --normalize runs")
+        else:
+            base = [r.final() for r in runs if r.env == env and not r.config.get("necsa", True)]
+            if not base:
+                raise ValueError(f"--normalize runs needs baseline (--necsa off) runs of {env}")
+            ref = float(np.mean(base))
+        if ref == random:
+            raise ValueError(f"{env}: the reference return equals the random return; cannot normalise")
+        refs[env] = {"random": random, "reference": ref}
+    if not tasks:
+        return {}, [], refs
+    n = min(len(groups[(e, m)]) for e in tasks for m in methods)
+    scores = {}
+    for m in methods:
+        cols = []
+        for e in tasks:
+            g = np.array([r.final() for r in groups[(e, m)][:n]])
+            cols.append((g - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
+        scores[m] = np.stack(cols, axis=1)
+    return scores, tasks, refs
+
+
+def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """IQM and mean with stratified-bootstrap 95% intervals, and P(NECSA-X > X) (rliable)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    if not scores:
+        return {}
+    warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+    rs = np.random.RandomState(seed)  # noqa: NPY002 (rliable takes a RandomState)
+    point, ci = rly.get_interval_estimates(
+        scores,
+        lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)]),
+        reps=reps,
+        random_state=rs,
+    )
+    out: dict[str, Any] = {
+        m: {
+            "iqm": float(point[m][0]),
+            "iqm_ci": [float(ci[m][0, 0]), float(ci[m][1, 0])],
+            "mean": float(point[m][1]),
+            "mean_ci": [float(ci[m][0, 1]), float(ci[m][1, 1])],
+            "runs_per_task": int(scores[m].shape[0]),
+        }
+        for m in scores
+    }
+    pairs = {}
+    for m in scores:
+        if m.startswith("NECSA-"):
+            backbone = m.split(" ")[0].removeprefix("NECSA-")
+            if backbone in scores:
+                pairs[f"{m} > {backbone}"] = (scores[m], scores[backbone])
+    if pairs:
+        p, pci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps, random_state=rs)
+        out["probability_of_improvement"] = {
+            k: {"p": float(np.ravel(p[k])[0]), "ci": np.ravel(pci[k]).astype(float).tolist()} for k in pairs
+        }
+    return out
+
+
+def plot_aggregates(scores: dict[str, np.ndarray], agg: dict, out: Path, reps: int = 2000) -> list[Path]:
+    """Interval estimates of IQM and mean, and the performance profile with its bands."""
+    from rliable import library as rly
+    from rliable import plot_utils
+
+    plt = _plt()
+    methods = sorted(scores)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 0.6 * len(methods) + 1.5))
+    for ax, name in zip(axes, ("iqm", "mean"), strict=True):
+        for i, m in enumerate(methods):
+            lo, hi = agg[m][f"{name}_ci"]
+            ax.plot([lo, hi], [i, i], linewidth=6, alpha=0.6)
+            ax.plot([agg[m][name]], [i], "k|", markersize=14)
+        ax.set_yticks(range(len(methods)), methods if name == "iqm" else [""] * len(methods))
+        ax.set_title(f"{name.upper()} of normalised final return (95% CI)")
+        ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    p1 = out / "aggregates.png"
+    fig.savefig(p1, dpi=100)
+    plt.close(fig)
+
+    top = max(1.0, max(float(s.max()) for s in scores.values()))
+    taus = np.linspace(min(0.0, min(float(s.min()) for s in scores.values())), top * 1.05, 81)
+    profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
+    from matplotlib.lines import Line2D
+
+    colors = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(methods)}
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_utils.plot_performance_profiles(
+        profiles, taus, performance_profile_cis=cis, colors=colors, xlabel="normalised score (tau)", ax=ax
+    )
+    ax.legend([Line2D([0], [0], color=colors[m], linewidth=2) for m in methods], methods, fontsize=8)
+    fig.tight_layout()
+    p2 = out / "performance_profile.png"
+    fig.savefig(p2, dpi=100)
+    plt.close(fig)
+    return [p1, p2]
+
+
+def ablations(runs: list[Run]) -> list[dict[str, Any]]:
+    """Groups of NECSA runs on one task that differ in exactly one setting (``ABLATION_KEYS``)."""
+    out = []
+    necsa_runs = [r for r in runs if r.config.get("necsa", True)]
+    for key in ABLATION_KEYS:
+        buckets: dict[tuple, list[Run]] = defaultdict(list)
+        for r in necsa_runs:
+            rest = {k: v for k, v in r.config.items() if k not in _NOT_METHOD | {key, "necsa_core", "versions"}}
+            buckets[(r.env, json.dumps(rest, sort_keys=True))].append(r)
+        for (env, _), group in buckets.items():
+            values = sorted({json.dumps(r.config.get(key)) for r in group})
+            if len(values) < 2:
+                continue
+            points = []
+            for v in values:
+                g = [r for r in group if json.dumps(r.config.get(key)) == v]
+                points.append(
+                    {
+                        "value": json.loads(v),
+                        "final": _stat([r.final() for r in g]),
+                        "auc": _stat([float(r.returns.mean()) for r in g]),
+                    }
+                )
+            out.append({"env": env, "setting": key, "points": points})
+    return out
+
+
+def plot_ablations(abl: list[dict[str, Any]], runs: list[Run], out: Path) -> list[Path]:
+    plt = _plt()
+    paths = []
+    for a in abl:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        xs = [_fmt(p["value"]) for p in a["points"]]
+        for name, offset in (("final", -0.1), ("auc", 0.1)):
+            ys = [p[name]["mean"] for p in a["points"]]
+            es = [p[name]["std"] for p in a["points"]]
+            ax.errorbar(np.arange(len(xs)) + offset, ys, yerr=es, fmt="o", capsize=4, label=name)
+        base = [r.final() for r in runs if r.env == a["env"] and not r.config.get("necsa", True)]
+        if base:
+            ax.axhline(float(np.mean(base)), color="grey", linestyle="--", label="baseline final")
+        ax.set_xticks(range(len(xs)), xs)
+        ax.set_xlabel(a["setting"])
+        ax.set_ylabel("evaluation return (mean +- std over seeds)")
+        ax.set_title(f"{a['env']}: NECSA against {a['setting']}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"ablation_{a['env']}_{a['setting']}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def visit_density(runs: list[Run], max_count: int = 10) -> list[dict[str, Any]]:
+    """From the saved memories: how many patterns were visited 1, 2, ..., >= max_count times, per task and order."""
+    from necsa import Necsa
+
+    acc: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
+    for r in runs:
+        path = r.path / "necsa_memory.npz"
+        if r.config.get("necsa", True) and path.exists():
+            counts = Necsa.load(path).memory.counts()
+            hist = np.bincount(np.minimum(counts, max_count), minlength=max_count + 1)[1:]
+            acc[(r.env, int(r.config.get("order", 3)))].append(hist)
+    out = []
+    for (env, order), hists in sorted(acc.items()):
+        h = np.mean(hists, axis=0)
+        out.append(
+            {
+                "env": env,
+                "order": order,
+                "runs": len(hists),
+                "patterns": float(h.sum()),
+                "visited_once": float(h[0]),
+                "histogram": h.tolist(),  # index i: visited i+1 times (the last: >= max_count)
+            }
+        )
+    return out
+
+
+def plot_density(density: list[dict[str, Any]], out: Path) -> list[Path]:
+    plt = _plt()
+    paths = []
+    for env in sorted({d["env"] for d in density}):
+        rows = [d for d in density if d["env"] == env]
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        width = 0.8 / len(rows)
+        for i, d in enumerate(rows):
+            h = np.asarray(d["histogram"])
+            x = np.arange(1, h.size + 1) + (i - (len(rows) - 1) / 2) * width
+            ax.bar(x, h, width=width, label=f"order {d['order']} ({d['patterns']:.0f} patterns)")
+        n = len(rows[0]["histogram"])
+        ax.set_xticks(range(1, n + 1), [str(i) for i in range(1, n)] + [f">={n}"])
+        ax.set_yscale("log")
+        ax.set_xlabel("visits of a pattern")
+        ax.set_ylabel("patterns (mean over seeds)")
+        ax.set_title(f"{env}: pattern visit density")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"density_{env}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def write_report(
+    root: str | os.PathLike,
+    out: str | os.PathLike,
+    at: list[int] = (),
+    normalize: str = "anchors",
+    reps: int = 2000,
+    include_unfinished: bool = False,
+) -> dict[str, Any]:
+    """Read the runs under ``root`` and write ``report.md``, ``report.json`` and the PNGs into ``out``."""
+    runs = load_runs(root, include_unfinished=include_unfinished)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    at = list(at)
+    cells = summarize(runs, at)
+    figures = plot_curves(runs, out, reps=reps)
+    scores, tasks, refs = normalized_scores(runs, normalize)
+    agg = aggregates(scores, reps=reps) if scores else {}
+    if scores:
+        figures += plot_aggregates(scores, agg, out, reps=reps)
+    abl = ablations(runs)
+    figures += plot_ablations(abl, runs, out)
+    density = visit_density(runs)
+    if density:
+        figures += plot_density(density, out)
+    report = {
+        "root": str(root),
+        "runs": len(runs),
+        "unfinished_included": include_unfinished,
+        "table": [c.__dict__ for c in cells],
+        "normalization": {"method": normalize, "tasks": tasks, "per_task": refs},
+        "aggregates": agg,
+        "ablations": abl,
+        "visit_density": density,
+        "figures": [p.name for p in figures],
+    }
+    _atomic_write(out / "report.json", json.dumps(report, indent=2))
+    md = [f"# NECSA report: {root}\n\n", f"{len(runs)} runs. Returns are evaluation returns (mean over episodes).\n\n"]
+    md.append(markdown_table(cells, at))
+    if agg:
+        md.append(f"\n## Aggregates over {', '.join(tasks)} (normalised final return, {normalize})\n")
+        md.append("| method | runs per task | IQM [95% CI] | mean [95% CI] |\n|---|---|---|---|\n")
+        for m in sorted(scores):
+            a = agg[m]
+            md.append(
+                f"| {m} | {a['runs_per_task']} | {a['iqm']:.3f} [{a['iqm_ci'][0]:.3f}, {a['iqm_ci'][1]:.3f}] | "
+                f"{a['mean']:.3f} [{a['mean_ci'][0]:.3f}, {a['mean_ci'][1]:.3f}] |\n"
+            )
+        for k, v in agg.get("probability_of_improvement", {}).items():
+            md.append(f"\nP({k}) = {v['p']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]\n")
+    if density:
+        md.append(
+            "\n## Pattern visit density\n\n| task | order | runs | patterns | visited once |\n|---|---|---|---|---|\n"
+        )
+        for d in density:
+            md.append(f"| {d['env']} | {d['order']} | {d['runs']} | {d['patterns']:.0f} | {d['visited_once']:.0f} |\n")
+    md.append("\n" + "\n".join(f"![{p.stem}]({p.name})" for p in figures) + "\n")
+    _atomic_write(out / "report.md", "".join(md))
+    return report

@@ -1,0 +1,355 @@
+"""Sweeps: a grid of ordinary ``necsa train`` runs, on local worker processes or as Ray tasks.
+
+A sweep is a list of :class:`~necsa.experiments.train.TrainConfig`, one per run directory
+``OUT/ENV-[necsa-]ALGO[-key=value ...]-SEED`` (the ``--set`` settings are in the name). Running a
+sweep again skips finished runs (``summary.json``), resumes interrupted ones from their checkpoints
+and starts the rest, so a killed sweep is continued by running the same command. A run that fails
+keeps its traceback in ``RUN/error.txt`` and does not stop the others. Each run holds an exclusive
+lock on ``RUN/.lock`` while it trains, so two sweeps never write into one run.
+
+Local runs are separate processes (``python -m necsa.experiments.sweep RUN_JSON``), each with one
+torch thread, their output in ``RUN/log.txt``. On Ray each run is a task with ``num_cpus=1``; run
+directories must then be on a filesystem that every node sees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import traceback
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from necsa.experiments.train import RESUME_OVERRIDES, TrainConfig, is_finished, load_config, resume, train
+
+__all__ = ["expand", "parse_seeds", "parse_setting", "run_sweep", "run_one", "SweepResult", "NECSA_ONLY"]
+
+# settings that only matter to the NECSA core: baseline runs do not vary them
+NECSA_ONLY = ("preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure")
+# settings that never go into a run's name or its identity
+_BOOKKEEPING = ("out", "quiet", "threads")
+
+
+def parse_seeds(text: str | Iterable[int]) -> list[int]:
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,2,7-8"`` -> [0, 2, 7, 8]; a list of ints is returned as is."""
+    if not isinstance(text, str):
+        return [int(s) for s in text]
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            a, _, b = part.strip().partition("-")
+            seeds.extend(range(int(a), int(b) + 1) if b else [int(a)])
+    except ValueError:
+        raise ValueError(f"--seeds {text!r}: write seeds like 0-4 or 0,2,5") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r}: give each seed once")
+    return seeds
+
+
+def _field_types() -> dict[str, str]:
+    return {f.name: str(f.type) for f in dataclasses.fields(TrainConfig)}
+
+
+def parse_setting(item: str) -> tuple[str, list[Any]]:
+    """``"order=1,2,3"`` -> ("order", [1, 2, 3]), values typed as in :class:`TrainConfig`.
+
+    ``hidden_sizes`` values are written like ``64x64``; booleans as on/off or true/false.
+    """
+    name, sep, values = item.partition("=")
+    name = name.strip().replace("-", "_")
+    types = _field_types()
+    if not sep or not values:
+        raise ValueError(f"--set {item!r}: write --set NAME=V1,V2 (for example --set order=1,3)")
+    if name not in types or name in _BOOKKEEPING or name == "env":
+        known = ", ".join(sorted(set(types) - set(_BOOKKEEPING)))
+        raise ValueError(f"--set {item!r}: unknown setting {name!r}; known: {known}")
+    return name, [_typed(name, types[name], v.strip()) for v in values.split(",")]
+
+
+def _typed(name: str, type_: str, text: str) -> Any:
+    try:
+        if type_.startswith("bool"):
+            if text.lower() not in ("on", "off", "true", "false", "1", "0"):
+                raise ValueError
+            return text.lower() in ("on", "true", "1")
+        if type_.startswith("tuple"):
+            return tuple(int(v) for v in text.lower().split("x"))
+        if text.lower() == "none" and "None" in type_:
+            return None
+        if type_.startswith("int"):
+            return int(text)
+        if type_.startswith("float"):
+            return float(text)
+        return text
+    except ValueError:
+        raise ValueError(f"--set {name}={text}: {text!r} is not a valid {type_}") from None
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if isinstance(v, tuple):
+        return "x".join(map(str, v))
+    return str(v)
+
+
+def run_name(config: TrainConfig, named: Sequence[str]) -> str:
+    """``ENV-[necsa-]ALGO[-key=value ...]-SEED``, with the ``--set`` settings that apply to the run."""
+    parts = [config.env, f"necsa-{config.algo}" if config.necsa else config.algo]
+    for k in named:
+        if config.necsa or k not in NECSA_ONLY:
+            parts.append(f"{k}={_fmt(getattr(config, k))}")
+    parts.append(str(config.seed))
+    return "-".join(parts)
+
+
+def expand(
+    out: str | os.PathLike,
+    envs: Sequence[str],
+    algos: Sequence[str] = ("td3",),
+    necsa: Sequence[bool] = (True, False),
+    seeds: Sequence[int] = (0,),
+    grid: dict[str, list[Any]] | None = None,
+    **fixed: Any,
+) -> list[TrainConfig]:
+    """All runs of a sweep, in an order that puts NECSA and its baseline for one seed side by side.
+
+    ``grid`` maps settings to the values to cross (``--set``); ``fixed`` are settings for every run
+    (``steps``, ``eval_every``...). NECSA-only settings are not crossed for the baseline runs.
+    Every config is validated here, so a bad value fails before any run starts.
+    """
+    grid = dict(grid or {})
+    for k in list(grid):
+        if k in ("algo", "necsa", "seed"):
+            raise ValueError(f"--set {k}=...: use --{k}{'s' if k == 'seed' else ''} for that")
+    names = sorted(grid)
+    configs: dict[str, TrainConfig] = {}
+    for env, algo in itertools.product(envs, algos):
+        for values in itertools.product(*(grid[k] for k in names)):
+            for seed, on in itertools.product(seeds, necsa):
+                settings = dict(fixed, env=env, algo=algo, seed=seed, necsa=on)
+                settings.update({k: v for k, v in zip(names, values, strict=True) if on or k not in NECSA_ONLY})
+                config = TrainConfig(**settings)
+                config.validate()
+                name = run_name(config, names)
+                config.out = str(Path(out) / name)
+                configs.setdefault(name, config)  # a baseline is shared by the NECSA settings
+    return list(configs.values())
+
+
+def _identity(config: TrainConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(config)
+    for k in _BOOKKEEPING:
+        d.pop(k)
+    d["hidden_sizes"] = list(d["hidden_sizes"])
+    return d
+
+
+# ----------------------------------------------------------------------------------------- one run
+def run_one(config: TrainConfig) -> str:
+    """Run, resume or skip one run of a sweep; return ``finished``, ``skipped``, ``busy`` or ``failed``."""
+    import fcntl
+
+    run_dir = config.run_dir
+    if is_finished(run_dir):
+        return "skipped"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = open(run_dir / ".lock", "w")  # noqa: SIM115 (held for the whole run)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        return "busy"
+    try:
+        (run_dir / "error.txt").unlink(missing_ok=True)
+        if (run_dir / "config.json").exists():
+            recorded = _identity(load_config(run_dir))
+            if recorded != _identity(config):
+                diff = sorted(k for k in recorded if recorded[k] != _identity(config)[k])
+                raise ValueError(
+                    f"{run_dir} holds a run with other settings ({', '.join(diff)} differ): "
+                    "remove it or give the sweep another --out"
+                )
+            resume(run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
+        else:
+            train(config)
+        return "finished"
+    except BaseException as e:
+        (run_dir / "error.txt").write_text("".join(traceback.format_exception(e)))
+        if not isinstance(e, Exception):
+            raise
+        return "failed"
+    finally:
+        lock.close()
+
+
+def _config_json(config: TrainConfig) -> str:
+    d = dataclasses.asdict(config)
+    d["out"] = str(Path(config.out).resolve())
+    return json.dumps(d)
+
+
+def _config_from_json(text: str) -> TrainConfig:
+    d = json.loads(text)
+    d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    return TrainConfig(**d)
+
+
+def _die_with_parent() -> None:
+    """Linux: a local run gets SIGTERM when its sweep dies, so a killed sweep leaves no orphans."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+# ----------------------------------------------------------------------------------------- a sweep
+@dataclass
+class SweepResult:
+    """What happened to each run of a sweep (run directory -> status)."""
+
+    status: dict[str, str]
+
+    def count(self, status: str) -> int:
+        return sum(1 for s in self.status.values() if s == status)
+
+    @property
+    def failed(self) -> list[str]:
+        return [name for name, s in self.status.items() if s in ("failed", "busy")]
+
+    def __str__(self) -> str:
+        counts = {s: self.count(s) for s in ("finished", "skipped", "failed", "busy") if self.count(s)}
+        return ", ".join(f"{n} {s}" for s, n in counts.items()) or "no runs"
+
+
+def run_sweep(
+    configs: Sequence[TrainConfig],
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> SweepResult:
+    """Run every config (skipping finished ones) on ``workers`` local processes, or on Ray.
+
+    ``ray_address``: None for local processes; ``auto`` or ``HOST:PORT`` for an existing Ray
+    cluster; ``local`` to start a Ray instance on this machine with ``workers`` CPUs. If Ray is
+    already initialised in this process, that instance is used.
+    """
+    from tqdm import tqdm
+
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    configs = [dataclasses.replace(c, quiet=True, threads=c.threads or 1) for c in configs]
+    status: dict[str, str] = {}
+    todo = []
+    for c in configs:
+        if is_finished(c.run_dir):
+            status[c.out] = "skipped"
+        else:
+            todo.append(c)
+    bar = tqdm(total=len(configs), initial=len(status), disable=not progress, unit="run", desc="sweep")
+
+    def show(running: int) -> None:
+        bar.set_postfix(
+            running=running,
+            done=sum(s in ("finished", "skipped") for s in status.values()),
+            failed=len([s for s in status.values() if s in ("failed", "busy")]),
+        )
+
+    show(0)
+    try:
+        if ray_address is None:
+            _run_local(todo, workers, status, bar, show)
+        else:
+            _run_ray(todo, workers, ray_address, status, bar, show)
+    finally:
+        bar.close()
+    return SweepResult({c.out: status.get(c.out, "not run") for c in configs})
+
+
+def _run_local(todo, workers, status, bar, show) -> None:
+    pending = list(todo)
+    running: dict[subprocess.Popen, tuple[TrainConfig, Any]] = {}
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                c = pending.pop(0)
+                c.run_dir.mkdir(parents=True, exist_ok=True)
+                log = open(c.run_dir / "log.txt", "a")  # noqa: SIM115 (closed when the run ends)
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "necsa.experiments.sweep", _config_json(c)],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    preexec_fn=_die_with_parent if sys.platform == "linux" else None,  # noqa: PLW1509
+                )
+                running[proc] = (c, log)
+            show(len(running))
+            time.sleep(0.2)
+            for proc in [p for p in running if p.poll() is not None]:
+                c, log = running.pop(proc)
+                log.close()
+                status[c.out] = {0: "finished", 3: "busy"}.get(proc.returncode, "failed")
+                if proc.returncode not in (0, 3) and not (c.run_dir / "error.txt").exists():
+                    (c.run_dir / "error.txt").write_text(
+                        f"the run's process exited with code {proc.returncode}; see log.txt\n"
+                    )
+                bar.update(1)
+    finally:
+        for proc in running:  # interrupted: stop the runs; they resume from their checkpoints
+            proc.terminate()
+        for proc, (_, log) in running.items():
+            proc.wait()
+            log.close()
+
+
+def _ray_task(config_json: str) -> str:
+    config = _config_from_json(config_json)
+    import torch
+
+    torch.set_num_threads(config.threads)
+    return run_one(config)
+
+
+def _run_ray(todo, workers, address, status, bar, show) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--ray needs Ray: pip install 'necsa[ray]'") from None
+    if not ray.is_initialized():
+        if address == "local":
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+    refs = {task.remote(_config_json(c)): c for c in todo}
+    while refs:
+        show(min(len(refs), workers))
+        done, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
+        for ref in done:
+            c = refs.pop(ref)
+            try:
+                status[c.out] = ray.get(ref)
+            except Exception as e:  # the worker died (out of memory, node lost)
+                status[c.out] = "failed"
+                (c.run_dir / "error.txt").write_text(f"Ray task failed: {e}\n")
+            bar.update(1)
+
+
+def _worker_main(argv: list[str]) -> int:
+    """``python -m necsa.experiments.sweep RUN_JSON``: one run of a local sweep."""
+    status = run_one(_config_from_json(argv[0]))
+    return {"finished": 0, "skipped": 0, "busy": 3}.get(status, 1)
+
+
+if __name__ == "__main__":
+    sys.exit(_worker_main(sys.argv[1:]))
