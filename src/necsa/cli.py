@@ -213,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epsilon", type=float)
     t.add_argument("--mode", choices=["state_action", "state"])
     t.add_argument("--revision", choices=["episode", "sample"])
+    t.add_argument("--measure", choices=["returns", "q"], help="score patterns by returns (NECSA) or critic Q")
     t.add_argument("--projection-dim", dest="projection_dim", type=int)
     t.add_argument("--bounds", type=float, help="grid observations in [-B, B] (overrides the preset)")
     t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")

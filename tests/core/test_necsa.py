@@ -252,3 +252,38 @@ def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch):
     assert path.read_bytes() == old
     assert os.listdir(tmp_path) == ["c.npz"]
     assert zipfile.is_zipfile(path)
+
+
+def test_q_measure_scores_patterns_by_their_window_values():
+    """values= (the Q-value ablation): each window adds the mean of its m step values."""
+    rng = np.random.default_rng(3)
+    core = Necsa(np.zeros(2), np.ones(2), grid=3, order=2, epsilon=0.5)
+    sums: dict[int, float] = {}
+    counts: dict[int, int] = {}
+    lo, hi = np.inf, -np.inf
+    for _ in range(30):
+        t = int(rng.integers(1, 12))
+        x, r, v = rng.uniform(0, 1, (t, 2)), rng.normal(size=t), rng.normal(size=t)
+        keys = core.keys(x)
+        w = (v[:-1] + v[1:]) / 2
+        expected = np.zeros(t)
+        if keys.size:
+            span = hi - lo if hi > lo else 0.0
+            mean_c = np.mean([(sums[k] / counts[k] - lo) / span for k in sums]) if sums and span else 0.0
+            for i, k in enumerate(keys.tolist()):
+                if k in sums and span:
+                    c = np.clip((sums[k] / counts[k] - lo) / span, 0, 1)
+                    expected[i] = 0.5 * (c - mean_c)
+        rev = core.process(x, r, values=v)
+        np.testing.assert_allclose(rev.deltas, expected, atol=1e-9)
+        for k, wv in zip(keys.tolist(), w, strict=True):
+            sums[k] = sums.get(k, 0.0) + wv
+            counts[k] = counts.get(k, 0) + 1
+        if keys.size:
+            lo, hi = min(lo, w.min()), max(hi, w.max())
+    assert core.memory.g_min == pytest.approx(lo) and core.memory.g_max == pytest.approx(hi)
+    st = core.memory.state()
+    got = dict(zip(st.keys.tolist(), (st.sums / st.counts).tolist(), strict=True))
+    assert got == pytest.approx({k: sums[k] / counts[k] for k in sums})
+    with pytest.raises(ValueError, match="values must have shape"):
+        core.process(np.zeros((3, 2)), np.zeros(3), values=np.zeros(2))

@@ -190,3 +190,15 @@ def test_half_written_checkpoints_are_ignored(tmp_path):
     (root / "step-000000500" / "state.json").write_text("{}")
     (root / "step-000001000").mkdir()
     assert latest_checkpoint(tmp_path) == root / "step-000000500"
+
+
+def test_q_measure_run_scores_patterns_by_the_critic(tmp_path):
+    run = train(TrainConfig(**SMALL, measure="q", out=str(tmp_path / "q")))
+    core = Necsa.load(run / "necsa_memory.npz")
+    eps = read_csv(run / "episodes.csv")
+    returns = [float(r["raw_return"]) for r in eps]
+    assert len(core.memory) > 0 and core.memory.n_episodes == len(eps)
+    # the range is that of the critic's window values, not of the episode returns
+    assert (core.memory.g_min, core.memory.g_max) != (min(returns), max(returns))
+    assert any(float(r["mean_abs_delta"]) > 0 for r in eps)
+    assert json.loads((run / "config.json").read_text())["measure"] == "q"

@@ -17,6 +17,7 @@ Bootstrapping is untouched: SB3 still treats truncation as non-terminal through 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -55,6 +56,10 @@ class NecsaReplayBuffer(ReplayBuffer):
     :param mode: ``state_action`` (x = concat(s, a), with a the action sent to the env, in the
         env's own range) or ``state`` (x = s).
     :param revision: ``episode`` or ``sample`` (see the module docstring).
+    :param measure: ``returns`` (NECSA) or ``q`` (the paper's ablation: a pattern is scored by the
+        average critic value of its steps). ``q`` needs ``value_fn(observations, buffer_actions)``
+        returning Q for a batch; it may be set after the model is built (``buffer.value_fn = ...``).
+        For an episode longer than the buffer, the steps no longer stored take the first stored value.
     Other parameters are those of ``stable_baselines3.common.buffers.ReplayBuffer``.
     """
 
@@ -71,6 +76,8 @@ class NecsaReplayBuffer(ReplayBuffer):
         necsa: Necsa,
         mode: Mode = "state_action",
         revision: RevisionMode = "episode",
+        measure: Literal["returns", "q"] = "returns",
+        value_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     ) -> None:
         super().__init__(
             buffer_size,
@@ -85,6 +92,8 @@ class NecsaReplayBuffer(ReplayBuffer):
             raise ValueError(f"mode must be 'state_action' or 'state', got {mode!r}")
         if revision not in ("episode", "sample"):
             raise ValueError(f"revision must be 'episode' or 'sample', got {revision!r}")
+        if measure not in ("returns", "q"):
+            raise ValueError(f"measure must be 'returns' or 'q', got {measure!r}")
         if not isinstance(observation_space, spaces.Box):
             raise ValueError("NecsaReplayBuffer needs a Box observation space (use hidden features otherwise)")
         obs_dim = int(np.prod(observation_space.shape))
@@ -100,6 +109,8 @@ class NecsaReplayBuffer(ReplayBuffer):
         self.necsa = necsa
         self.mode = mode
         self.revision = revision
+        self.measure = measure
+        self.value_fn = value_fn
         self.raw_rewards = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         if revision == "sample":
             self.pattern_keys = np.zeros((self.buffer_size, self.n_envs), dtype=np.uint64)
@@ -174,7 +185,14 @@ class NecsaReplayBuffer(ReplayBuffer):
         x, r, pos = self._ep_x[env, :t], self._ep_r[env, :t], self._ep_pos[env, :t]
         # only the last buffer_size steps of an episode can still be in the buffer
         keep = slice(max(0, t - self.buffer_size), t)
-        rev = self.necsa.process(x, r)
+        values = None
+        if self.measure == "q":
+            if self.value_fn is None:
+                raise ValueError("measure='q' needs value_fn (the critic): set buffer.value_fn before training")
+            p = pos[keep]
+            q = np.asarray(self.value_fn(self.observations[p, env], self.actions[p, env]), dtype=np.float64)
+            values = np.concatenate([np.full(t - q.shape[0], q[0]), q.reshape(-1)])
+        rev = self.necsa.process(x, r, values=values)
         if self.revision == "episode":
             self.rewards[pos[keep], env] = rev.revised[keep]
         else:

@@ -209,26 +209,39 @@ class EpisodicMemory:
         return self._deltas(s, c, found, epsilon), found
 
     # ----------------------------------------------------------------------------- updates
-    def add_episode(self, keys: np.ndarray, episode_return: float) -> None:
+    def add_episode(self, keys: np.ndarray, episode_return: float, values: np.ndarray | None = None) -> None:
         """ADD / UPDATE: count every occurrence of each key with the episode's raw return.
 
         An episode without any full window (``keys`` empty) still updates ``G_min`` / ``G_max``.
+        With ``values`` (one per key, the Q-value measurement of SPEC section 9), each occurrence adds
+        its own value instead of the return, and the normalising range is that of the values.
         """
-        self._update(keys, episode_return, None)
+        self._update(keys, episode_return, None, values)
 
-    def revise_and_add(self, keys: np.ndarray, episode_return: float, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+    def revise_and_add(
+        self, keys: np.ndarray, episode_return: float, epsilon: float, values: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``deltas(keys, epsilon)`` with the memory as it stands, then ``add_episode`` — in one pass.
 
         Returns the deltas and the found mask, exactly as :meth:`deltas` would before the update.
         """
-        return self._update(keys, episode_return, float(epsilon))
+        return self._update(keys, episode_return, float(epsilon), values)
 
-    def _update(self, keys, episode_return, epsilon):
+    def _update(self, keys, episode_return, epsilon, values=None):
         g = float(episode_return)
         if not math.isfinite(g):
             raise ValueError(f"episode return must be finite, got {g!r}")
         q = np.asarray(keys, dtype=np.uint64)
         u, inv, cnt = np.unique(q, return_inverse=True, return_counts=True)
+        if values is None:  # every occurrence adds the return: the sum per key is g * count
+            add = g * cnt
+            lo = hi = g
+        else:  # every occurrence adds its own value (the Q-value measurement)
+            values = np.asarray(values, dtype=np.float64)
+            if values.shape != q.shape or not np.isfinite(values).all():
+                raise ValueError(f"values must be finite with one per key, shape {q.shape}, got {values.shape}")
+            add = np.bincount(inv, weights=values, minlength=u.shape[0])
+            lo, hi = (float(values.min()), float(values.max())) if values.size else (math.inf, -math.inf)
         main, recent = self._main, self._recent
         located = self._locate(u)
         pos_m, in_m, pos_r, in_r = located
@@ -236,24 +249,24 @@ class EpisodicMemory:
         if epsilon is not None:
             s, c, found = self._gather(located)
             out = (self._deltas(s, c, found, epsilon)[inv], found[inv])
-        self.g_min = min(self.g_min, g)
-        self.g_max = max(self.g_max, g)
+        self.g_min = min(self.g_min, lo)
+        self.g_max = max(self.g_max, hi)
         self.n_episodes += 1
         if u.shape[0] == 0:
             return out
         for run, pos, present in ((main, pos_m, in_m), (recent, pos_r, in_r)):
             if present.any():
                 p = pos[present]
-                k = cnt[present]
                 old = run.sums[p] / run.counts[p]
-                run.sums[p] += g * k
-                run.counts[p] += k
+                run.sums[p] += add[present]
+                run.counts[p] += cnt[present]
                 self._sum_avg += float((run.sums[p] / run.counts[p] - old).sum())
         new = ~(in_m | in_r)
         if new.any():
             new_cnt = cnt[new].astype(np.int64)
-            recent.insert(u[new], g * new_cnt, new_cnt)
-            self._sum_avg += g * int(new_cnt.shape[0])
+            recent.insert(u[new], add[new], new_cnt)
+            # a new key's average is g exactly (not g * count / count) when it adds the return
+            self._sum_avg += g * int(new_cnt.shape[0]) if values is None else float((add[new] / new_cnt).sum())
             if len(recent) > max(_MIN_RECENT, 64 * math.isqrt(len(main))):
                 self._merge()
         return out

@@ -241,13 +241,27 @@ class Necsa:
         """Add an episode, as returned by :meth:`revise`, to the memory."""
         self.memory.add_episode(revision.keys, revision.episode_return)
 
-    def process(self, x, rewards) -> Revision:
+    def process(self, x, rewards, values=None) -> Revision:
         """Revise one finished episode with the memory as it stood before it, then add it.
 
         Same result as ``rev = revise(x, rewards); add(rev)``, in one pass over the memory.
+
+        :param values: optional, shape ``(T,)``: a measure of each step (the critic's Q(s_t, a_t) in
+            the paper's Q-value ablation). A pattern is then scored by the average value of its
+            concrete steps (each window adds the mean of ``values[t:t+m]``) instead of by the
+            episode's return, normalised by the range of those window values.
         """
         r, keys, g = self._episode(x, rewards)
-        d, found = self.memory.revise_and_add(keys, g, self.epsilon)
+        window_values = None
+        if values is not None:
+            v = np.asarray(values, dtype=np.float64)
+            if v.shape != r.shape:
+                raise ValueError(f"values must have shape {r.shape} (one per step), got {v.shape}")
+            _check_finite("values", v)
+            m = self.order
+            c = np.concatenate([[0.0], np.cumsum(v)])
+            window_values = (c[m:] - c[:-m]) / m if v.shape[0] >= m else np.zeros(0)
+        d, found = self.memory.revise_and_add(keys, g, self.epsilon, values=window_values)
         return self._revision(r, keys, d, found, g)
 
     def process_episode(self, x, rewards) -> np.ndarray:

@@ -65,6 +65,7 @@ class TrainConfig:
     epsilon: float | None = None
     mode: str = "state_action"
     revision: str = "episode"
+    measure: str = "returns"
     projection_dim: int | None = None
     bounds: float | None = None
     eval_every: int = 5000
@@ -95,6 +96,8 @@ class TrainConfig:
             raise ValueError(f"--mode must be state_action or state, got {self.mode!r}")
         if self.revision not in ("episode", "sample"):
             raise ValueError(f"--revision must be episode or sample, got {self.revision!r}")
+        if self.measure not in ("returns", "q"):
+            raise ValueError(f"--measure must be returns or q, got {self.measure!r}")
         if self.epsilon is not None and not (math.isfinite(self.epsilon) and self.epsilon >= 0):
             raise ValueError(f"--epsilon must be a finite number >= 0, got {self.epsilon}")
         if self.bounds is not None and not (math.isfinite(self.bounds) and self.bounds > 0):
@@ -297,11 +300,22 @@ def _run(config: TrainConfig, resume: bool) -> Path:
     )
     if core is not None:
         kwargs["replay_buffer_class"] = NecsaReplayBuffer
-        kwargs["replay_buffer_kwargs"] = dict(necsa=core, mode=config.mode, revision=config.revision)
+        kwargs["replay_buffer_kwargs"] = dict(
+            necsa=core, mode=config.mode, revision=config.revision, measure=config.measure
+        )
     if config.algo == "td3":
         model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, **kwargs)
     else:
         model = DDPG("MlpPolicy", env, **kwargs)
+    if core is not None and config.measure == "q":
+
+        def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                obs = torch.as_tensor(observations, dtype=torch.float32)
+                act = torch.as_tensor(actions, dtype=torch.float32)
+                return model.critic.q1_forward(obs, act).numpy().reshape(-1)
+
+        model.replay_buffer.value_fn = q_values
     eval_env.reset(seed=config.seed + 10_000)
     state = {"last_eval": float("nan"), "last_eval_step": -1, "wall_seconds": 0.0, "resumed_at": []}
     if checkpoint is not None:
