@@ -202,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help=cmd_train.__doc__, description=cmd_train.__doc__)
     t.add_argument("--config", help="a TOML file with the same settings (flags override it)")
     t.add_argument("--env", help="Gymnasium task, e.g. Hopper-v5")
-    t.add_argument("--algo", choices=["td3", "ddpg"])
+    t.add_argument("--algo", choices=["td3", "ddpg", "dqn"], help="td3 or ddpg (MuJoCo, default td3), dqn (Atari)")
     t.add_argument("--seed", type=int)
     t.add_argument("--steps", type=int, help="env steps (default 100000)")
     t.add_argument("--out", help="run directory (default runs/ENV-ALGO-SEED)")
@@ -211,14 +211,26 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--grid", type=int)
     t.add_argument("--order", type=int)
     t.add_argument("--epsilon", type=float)
-    t.add_argument("--mode", choices=["state_action", "state"])
+    t.add_argument("--mode", choices=["state_action", "state", "hidden"], help="default state_action; Atari: hidden")
     t.add_argument("--revision", choices=["episode", "sample"])
     t.add_argument("--measure", choices=["returns", "q"], help="score patterns by returns (NECSA) or critic Q")
     t.add_argument("--projection-dim", dest="projection_dim", type=int)
     t.add_argument("--bounds", type=float, help="grid observations in [-B, B] (overrides the preset)")
     t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")
     t.add_argument("--eval-episodes", dest="eval_episodes", type=int, help="default 10")
-    t.add_argument("--learning-starts", dest="learning_starts", type=int, help="random steps first (default 10000)")
+    t.add_argument(
+        "--learning-starts", dest="learning_starts", type=int, help="steps before learning (10000; DQN 5000)"
+    )
+    t.add_argument("--learning-rate", dest="learning_rate", type=float, help="3e-4; DQN 1e-4")
+    t.add_argument("--train-freq", dest="train_freq", type=int, help="env steps per gradient step (1; DQN 4)")
+    t.add_argument("--n-steps", dest="n_steps", type=int, help="DQN: n-step returns (3)")
+    t.add_argument("--target-update", dest="target_update", type=int, help="DQN: steps between target updates (500)")
+    t.add_argument(
+        "--exploration-steps",
+        dest="exploration_steps",
+        type=int,
+        help="DQN: epsilon 1 -> 0.05 over (min(1M, steps/10))",
+    )
     t.add_argument("--batch-size", dest="batch_size", type=int)
     t.add_argument("--buffer-size", dest="buffer_size", type=int)
     t.add_argument("--hidden-sizes", dest="hidden_sizes", type=int, nargs="+", help="default 256 256")
@@ -231,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help=cmd_sweep.__doc__, description=cmd_sweep.__doc__)
     w.add_argument("--file", help="a TOML sweep file with the same keys ([set] and [fixed] tables); flags override it")
     w.add_argument("--env", nargs="+", help="tasks, e.g. Hopper-v5 Walker2d-v5")
-    w.add_argument("--algo", nargs="+", choices=["td3", "ddpg"], help="backbones (default td3)")
+    w.add_argument("--algo", nargs="+", choices=["td3", "ddpg", "dqn"], help="backbones (default td3; Atari: dqn)")
     w.add_argument("--necsa", nargs="+", help="on, off or both (default: on off)")
     w.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default 0)")
     w.add_argument("--set", action="append", metavar="NAME=V1,V2", help="cross a setting, e.g. --set order=1,2,3")

@@ -166,13 +166,27 @@ def test_ray_sweep(tmp_path):
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         out = tmp_path / "ray"
-        configs = expand(out, ["InvertedPendulum-v5"], necsa=[True, False], seeds=[0], **dict(FIXED, steps=400))
+        configs = expand(out, ["InvertedPendulum-v5"], necsa=[True, False], seeds=[0, 1], **dict(FIXED, steps=400))
         result = run_sweep(configs, ray_address="auto", progress=False)
-        assert result.count("finished") == 2, result.status
-        assert run_sweep(configs, ray_address="auto", progress=False).count("skipped") == 2
+        assert result.count("finished") == 4, result.status
+        assert run_sweep(configs, ray_address="auto", progress=False).count("skipped") == 4
     finally:
         ray.shutdown()
     runs = load_runs(out)
     assert sorted(r.label for r in runs) == ["NECSA-TD3", "TD3"]
     assert all(len(r.steps) == 2 for r in runs)
-    assert len(summarize(runs)) == 2
+    assert [len(c.seeds) for c in summarize(runs)] == [2, 2]
+
+
+def test_sweep_file(tmp_path, capsys):
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(
+        'env = ["Hopper-v5", "Walker2d-v5"]\nseeds = "0-1"\nnecsa = ["on"]\nsteps = 1000\n'
+        f'out = "{tmp_path / "s"}"\n[set]\ngrid = [4, 6]\n[fixed]\neval_every = 500\n'
+    )
+    assert main(["sweep", "--file", str(spec), "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == "8 runs" and lines[0].endswith("Hopper-v5-necsa-td3-grid=4-0")
+    spec.write_text('env = "Hopper-v5"\nout = "x"\nseed = 3\n')
+    assert main(["sweep", "--file", str(spec), "--dry-run"]) == 2
+    assert "unknown keys seed" in capsys.readouterr().err

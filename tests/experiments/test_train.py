@@ -66,7 +66,7 @@ def test_episode_mode_buffer_matches_core(tmp_path):
     from necsa.adapters.sb3 import NecsaReplayBuffer
     from necsa.experiments.train import build_core
 
-    cfg = TrainConfig(**SMALL)
+    cfg = TrainConfig(**SMALL).resolved()
     env = gym.make(cfg.env)
     core = build_core(cfg, env)
     model = TD3(
@@ -124,22 +124,34 @@ def test_config_file_and_unknown_keys(tmp_path, capsys):
     assert "unknown settings grdi" in capsys.readouterr().err
 
 
-def _same_policy(a, b):
+def same_policy(a, b):
     import torch
 
     pa, pb = torch.load(a, weights_only=True), torch.load(b, weights_only=True)
     return pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
-@pytest.mark.parametrize("necsa, revision", [(True, "episode"), (True, "sample"), (False, "episode")])
-def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
-    """Kill a run with SIGKILL after its first checkpoint, resume it: same logs, same final policy."""
+def kill_after_first_checkpoint(argv, run_dir):
+    """Start ``necsa ARGV`` in a process, SIGKILL it once its first checkpoint is complete."""
     import os
     import signal
     import subprocess
     import sys
     import time
 
+    proc = subprocess.Popen([sys.executable, "-m", "necsa.cli", *argv])
+    deadline = time.monotonic() + 300
+    while not list((run_dir / "checkpoints").glob("step-*/state.json")) and time.monotonic() < deadline:
+        assert proc.poll() is None, "the run ended before its first checkpoint"
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (run_dir / "summary.json").exists(), "the run finished before it was killed"
+
+
+@pytest.mark.parametrize("necsa, revision", [(True, "episode"), (True, "sample"), (False, "episode")])
+def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
+    """Kill a run with SIGKILL after its first checkpoint, resume it: same logs, same final policy."""
     settings = dict(SMALL, steps=2000, checkpoint_every=500, necsa=necsa, revision=revision)
     whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
     assert not (whole / "checkpoints").exists()  # a finished run keeps no checkpoints
@@ -149,19 +161,12 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
         f"--{k.replace('_', '-')}={v}" for k, v in settings.items() if k not in ("hidden_sizes", "quiet", "necsa")
     ]
     argv += ["--quiet", "--hidden-sizes", "32", "32"] + ([] if necsa else ["--no-necsa"])
-    proc = subprocess.Popen([sys.executable, "-m", "necsa.cli", *argv])
-    deadline = time.monotonic() + 120
-    while not list((killed / "checkpoints").glob("step-*/state.json")) and time.monotonic() < deadline:
-        assert proc.poll() is None, "the run ended before its first checkpoint"
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert not (killed / "summary.json").exists(), "the run finished before it was killed"
+    kill_after_first_checkpoint(argv, killed)
 
     assert main(["train", "--resume", str(killed), "--quiet"]) == 0
     for name in ("eval.csv", "episodes.csv"):
         assert (killed / name).read_text() == (whole / name).read_text(), name
-    assert _same_policy(killed / "policy.pt", whole / "policy.pt")
+    assert same_policy(killed / "policy.pt", whole / "policy.pt")
     if necsa:
         a, b = Necsa.load(killed / "necsa_memory.npz"), Necsa.load(whole / "necsa_memory.npz")
         assert np.array_equal(a.memory.state().keys, b.memory.state().keys)

@@ -23,14 +23,14 @@ from typing import Any, Literal
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from necsa.core import Necsa
 
-__all__ = ["NecsaReplayBuffer", "EpisodeRecord"]
+__all__ = ["NecsaReplayBuffer", "NecsaNStepReplayBuffer", "EpisodeRecord"]
 
-Mode = Literal["state_action", "state"]
+Mode = Literal["state_action", "state", "hidden"]
 RevisionMode = Literal["episode", "sample"]
 
 
@@ -46,6 +46,7 @@ class EpisodeRecord:
     mean_score: float
     hit_rate: float
     mean_abs_delta: float
+    added: int = 0  # the buffer's add() calls when the episode ended (to place it among env steps)
 
 
 class NecsaReplayBuffer(ReplayBuffer):
@@ -56,6 +57,9 @@ class NecsaReplayBuffer(ReplayBuffer):
     :param mode: ``state_action`` (x = concat(s, a), with a the action sent to the env, in the
         env's own range) or ``state`` (x = s).
     :param revision: ``episode`` or ``sample`` (see the module docstring).
+    :param feature_fn: ``hidden`` mode: maps a batch of stored observations to the vectors the core
+        abstracts (for example :class:`necsa.adapters.features.HiddenFeatures` on the Q-network's
+        conv trunk); called once per finished episode on all its observations.
     :param measure: ``returns`` (NECSA) or ``q`` (the paper's ablation: a pattern is scored by the
         average critic value of its steps). ``q`` needs ``value_fn(observations, buffer_actions)``
         returning Q for a batch; it may be set after the model is built (``buffer.value_fn = ...``).
@@ -78,6 +82,8 @@ class NecsaReplayBuffer(ReplayBuffer):
         revision: RevisionMode = "episode",
         measure: Literal["returns", "q"] = "returns",
         value_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        feature_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+        **kwargs: Any,
     ) -> None:
         super().__init__(
             buffer_size,
@@ -87,9 +93,14 @@ class NecsaReplayBuffer(ReplayBuffer):
             n_envs=n_envs,
             optimize_memory_usage=optimize_memory_usage,
             handle_timeout_termination=handle_timeout_termination,
+            **kwargs,
         )
-        if mode not in ("state_action", "state"):
-            raise ValueError(f"mode must be 'state_action' or 'state', got {mode!r}")
+        if mode not in ("state_action", "state", "hidden"):
+            raise ValueError(f"mode must be 'state_action', 'state' or 'hidden', got {mode!r}")
+        if revision == "sample" and getattr(self, "n_steps", 1) > 1:
+            raise ValueError(
+                "revision='sample' works with 1-step returns only: use revision='episode' with n_steps > 1"
+            )
         if revision not in ("episode", "sample"):
             raise ValueError(f"revision must be 'episode' or 'sample', got {revision!r}")
         if measure not in ("returns", "q"):
@@ -99,8 +110,8 @@ class NecsaReplayBuffer(ReplayBuffer):
         obs_dim = int(np.prod(observation_space.shape))
         act_dim = int(np.prod(action_space.shape)) if isinstance(action_space, spaces.Box) else 0
         if mode == "state_action" and not isinstance(action_space, spaces.Box):
-            raise ValueError("mode 'state_action' needs a Box action space; use mode 'state'")
-        want = obs_dim + act_dim if mode == "state_action" else obs_dim
+            raise ValueError("mode 'state_action' needs a Box action space; use mode 'state' or 'hidden'")
+        want = {"state_action": obs_dim + act_dim, "state": obs_dim, "hidden": necsa.dim}[mode]
         if necsa.dim != want:
             raise ValueError(
                 f"the NECSA core takes vectors of width {necsa.dim}, but mode {mode!r} gives {want} "
@@ -111,6 +122,7 @@ class NecsaReplayBuffer(ReplayBuffer):
         self.revision = revision
         self.measure = measure
         self.value_fn = value_fn
+        self.feature_fn = feature_fn
         self.raw_rewards = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         if revision == "sample":
             self.pattern_keys = np.zeros((self.buffer_size, self.n_envs), dtype=np.uint64)
@@ -119,29 +131,33 @@ class NecsaReplayBuffer(ReplayBuffer):
         if isinstance(action_space, spaces.Box):
             self._act_low = action_space.low.astype(np.float64).reshape(-1)
             self._act_high = action_space.high.astype(np.float64).reshape(-1)
-        # open episode of each env: vectors, raw rewards and buffer positions, grown as needed
-        self._ep_x = np.zeros((self.n_envs, 1024, want))
+        # open episode of each env: vectors (none in hidden mode: features are computed at the
+        # episode's end, in one batch), raw rewards and buffer positions, grown as needed
+        self._ep_x = np.zeros((self.n_envs, 1024, 0 if mode == "hidden" else want))
         self._ep_r = np.zeros((self.n_envs, 1024))
         self._ep_pos = np.zeros((self.n_envs, 1024), dtype=np.int64)
         self._ep_len = np.zeros(self.n_envs, dtype=np.int64)
         self.finished: list[EpisodeRecord] = []
+        self.n_adds = 0  # add() calls so far
 
     # --------------------------------------------------------------------------- SB3 hooks
     def add(self, obs, next_obs, action, reward, done, infos) -> None:
         pos = self.pos
         super().add(obs, next_obs, action, reward, done, infos)
+        self.n_adds += 1
         r = np.asarray(reward, dtype=np.float64).reshape(self.n_envs)
         self.raw_rewards[pos] = r
         if self.revision == "sample":
             self.has_key[pos] = False  # the slot's previous transition and its key are gone
-        x = np.asarray(obs, dtype=np.float64).reshape(self.n_envs, -1)
-        if self.mode == "state_action":
-            x = np.concatenate([x, self.env_action(np.asarray(action).reshape(self.n_envs, -1))], axis=1)
         t = self._ep_len
         if t.max() == self._ep_r.shape[1]:
             self._grow()
         envs = np.arange(self.n_envs)
-        self._ep_x[envs, t] = x
+        if self.mode != "hidden":
+            x = np.asarray(obs, dtype=np.float64).reshape(self.n_envs, -1)
+            if self.mode == "state_action":
+                x = np.concatenate([x, self.env_action(np.asarray(action).reshape(self.n_envs, -1))], axis=1)
+            self._ep_x[envs, t] = x
         self._ep_r[envs, t] = r
         self._ep_pos[envs, t] = pos
         self._ep_len += 1
@@ -149,6 +165,8 @@ class NecsaReplayBuffer(ReplayBuffer):
             self._finish(int(i))
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
+        if self.revision == "episode":  # the revised rewards are in the buffer: sample as the base class does
+            return super()._get_samples(batch_inds, env)
         # the global numpy RNG, as SB3 itself uses (seeded by set_random_seed)
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))  # noqa: NPY002
         if self.optimize_memory_usage:
@@ -156,9 +174,8 @@ class NecsaReplayBuffer(ReplayBuffer):
         else:
             next_obs = self.next_observations[batch_inds, env_indices, :]
         rewards = self.rewards[batch_inds, env_indices].astype(np.float64)
-        if self.revision == "sample":
-            keys = self.pattern_keys[batch_inds, env_indices]
-            rewards = rewards + np.where(self.has_key[batch_inds, env_indices], self.necsa.deltas(keys), 0.0)
+        keys = self.pattern_keys[batch_inds, env_indices]
+        rewards = rewards + np.where(self.has_key[batch_inds, env_indices], self.necsa.deltas(keys), 0.0)
         data = (
             self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
             self.actions[batch_inds, env_indices, :],
@@ -185,6 +202,14 @@ class NecsaReplayBuffer(ReplayBuffer):
         x, r, pos = self._ep_x[env, :t], self._ep_r[env, :t], self._ep_pos[env, :t]
         # only the last buffer_size steps of an episode can still be in the buffer
         keep = slice(max(0, t - self.buffer_size), t)
+        if self.mode == "hidden":
+            if self.feature_fn is None:
+                raise ValueError("mode='hidden' needs feature_fn (the network's features): set buffer.feature_fn")
+            if t > self.buffer_size:
+                raise ValueError(f"an episode of {t} steps does not fit the buffer ({self.buffer_size}) in hidden mode")
+            x = np.asarray(self.feature_fn(self.observations[pos, env]), dtype=np.float64)
+            if x.shape != (t, self.necsa.dim):
+                raise ValueError(f"feature_fn gave shape {x.shape}, the core needs ({t}, {self.necsa.dim})")
         values = None
         if self.measure == "q":
             if self.value_fn is None:
@@ -212,6 +237,7 @@ class NecsaReplayBuffer(ReplayBuffer):
                 mean_score=self.necsa.memory.mean_score,
                 hit_rate=rev.hit_rate,
                 mean_abs_delta=rev.mean_abs_delta,
+                added=self.n_adds,
             )
         )
 
@@ -229,6 +255,7 @@ class NecsaReplayBuffer(ReplayBuffer):
             "extra/ep_r": self._ep_r[:, :t],
             "extra/ep_pos": self._ep_pos[:, :t],
             "extra/ep_len": self._ep_len,
+            "extra/n_adds": np.array(self.n_adds),
         }
 
     def restore_extra(self, arrays: dict[str, np.ndarray]) -> None:
@@ -239,8 +266,17 @@ class NecsaReplayBuffer(ReplayBuffer):
         self._ep_r[:, :t] = arrays["extra/ep_r"]
         self._ep_pos[:, :t] = arrays["extra/ep_pos"]
         self._ep_len[:] = arrays["extra/ep_len"]
+        self.n_adds = int(arrays["extra/n_adds"])
 
     def pop_finished(self) -> list[EpisodeRecord]:
         """The episodes finished since the last call (for logging)."""
         out, self.finished = self.finished, []
         return out
+
+
+class NecsaNStepReplayBuffer(NecsaReplayBuffer, NStepReplayBuffer):
+    """:class:`NecsaReplayBuffer` with SB3's n-step returns (``n_steps``, ``gamma`` keyword arguments).
+
+    The n-step return is computed at sampling time from the buffer's rewards, which ``episode``
+    revision has already revised. ``sample`` revision is not supported with ``n_steps > 1``.
+    """

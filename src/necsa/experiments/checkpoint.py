@@ -49,56 +49,97 @@ def _is_mujoco(base) -> bool:
     return hasattr(base, "model") and hasattr(base, "data") and type(base.data).__module__.startswith("mujoco")
 
 
+def _is_ale(base) -> bool:
+    return hasattr(base, "ale") and type(base.ale).__module__.startswith("ale_py")
+
+
 def check_env_savable(env) -> None:
     """Raise a ValueError naming the fix when this env's state cannot go into a checkpoint."""
     base = _layers(env)[-1]
-    if not (_is_mujoco(base) or isinstance(getattr(base, "state", None), np.ndarray)):
+    if not (_is_mujoco(base) or _is_ale(base) or isinstance(getattr(base, "state", None), np.ndarray)):
         raise ValueError(
-            f"checkpoints need an env whose state can be saved (MuJoCo or classic control), "
+            f"checkpoints need an env whose state can be saved (MuJoCo, Atari or classic control), "
             f"not {type(base).__name__}: pass --checkpoint-every 0"
         )
 
 
-def env_state(env) -> dict[str, Any]:
-    """A JSON-able snapshot of a Gymnasium env (MuJoCo physics or a classic-control ``state``)."""
-    import mujoco
+def env_state(env) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """A snapshot of a Gymnasium env: JSON-able values and arrays.
 
+    The base env's RNG and its state (MuJoCo physics through ``mj_getState``, the ALE's emulator and
+    RNG through ``cloneState``, or a classic-control ``state``), and the wrappers that keep state
+    between steps: time limit, Monitor, episodic life, frame stack.
+    """
     layers = _layers(env)
     base = layers[-1]
     out: dict[str, Any] = {"np_random": _bitgen_state(base.np_random)}
+    arrays: dict[str, np.ndarray] = {}
     if _is_mujoco(base):
+        import mujoco
+
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         s = np.empty(mujoco.mj_stateSize(base.model, spec))
         mujoco.mj_getState(base.model, base.data, s, spec)
-        out["mujoco"] = s.tolist()
+        arrays["mujoco"] = s
+    elif _is_ale(base):
+        arrays["ale"] = np.frombuffer(base.ale.cloneState(include_rng=True).serialize(), dtype=np.uint8)
     else:
-        out["state"] = np.asarray(base.state, dtype=np.float64).tolist()
+        arrays["state"] = np.asarray(base.state, dtype=np.float64)
     for layer in layers[:-1]:
+        name = type(layer).__name__
         if hasattr(layer, "_elapsed_steps"):
             out["elapsed_steps"] = layer._elapsed_steps
-        if type(layer).__name__ == "Monitor":
+        if name == "Monitor":
             out["monitor"] = {"rewards": list(map(float, layer.rewards)), "total_steps": layer.total_steps}
-    return out
+        if name == "EpisodicLifeEnv":
+            out["episodic_life"] = {"lives": int(layer.lives), "was_real_done": bool(layer.was_real_done)}
+        if name == "FrameStackObservation":
+            arrays["frame_stack"] = np.stack(list(layer.obs_queue))
+    return out, arrays
 
 
-def set_env_state(env, state: dict[str, Any]) -> None:
+def set_env_state(env, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
     """Restore :func:`env_state` into an env that has been reset once (so its wrappers allow steps)."""
-    import mujoco
+    from collections import deque
 
     layers = _layers(env)
     base = layers[-1]
     base.np_random.bit_generator.state = state["np_random"]
-    if "mujoco" in state:
-        mujoco.mj_setState(base.model, base.data, np.asarray(state["mujoco"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+    if "mujoco" in arrays:
+        import mujoco
+
+        mujoco.mj_setState(base.model, base.data, arrays["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
+    elif "ale" in arrays:
+        import ale_py
+
+        base.ale.restoreState(ale_py.ALEState(arrays["ale"].tobytes()))
     else:
-        base.state = np.asarray(state["state"], dtype=base.state.dtype)
+        base.state = arrays["state"].astype(base.state.dtype)
     for layer in layers[:-1]:
+        name = type(layer).__name__
         if hasattr(layer, "_elapsed_steps") and "elapsed_steps" in state:
             layer._elapsed_steps = state["elapsed_steps"]
-        if type(layer).__name__ == "Monitor" and "monitor" in state:
+        if name == "Monitor" and "monitor" in state:
             layer.rewards = list(state["monitor"]["rewards"])
             layer.total_steps = state["monitor"]["total_steps"]
             layer.needs_reset = False
+        if name == "EpisodicLifeEnv" and "episodic_life" in state:
+            layer.lives = state["episodic_life"]["lives"]
+            layer.was_real_done = state["episodic_life"]["was_real_done"]
+        if name == "FrameStackObservation" and "frame_stack" in arrays:
+            layer.obs_queue = deque(list(arrays["frame_stack"]), maxlen=layer.stack_size)
+
+
+def _optimizers(policy) -> dict[str, Any]:
+    """The optimizers of an SB3 policy: actor and critic (TD3, DDPG) or the Q-network's (DQN)."""
+    found = {}
+    for name in ("actor", "critic"):
+        part = getattr(policy, name, None)
+        if part is not None and getattr(part, "optimizer", None) is not None:
+            found[name] = part.optimizer
+    if getattr(policy, "optimizer", None) is not None:
+        found["policy"] = policy.optimizer
+    return found
 
 
 def _bitgen_state(gen: np.random.Generator) -> dict:
@@ -177,18 +218,15 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
     final = root / f"step-{step:09d}"
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
     try:
-        policy = model.policy
-        torch.save(
-            {
-                "policy": policy.state_dict(),
-                "actor_optimizer": policy.actor.optimizer.state_dict(),
-                "critic_optimizer": policy.critic.optimizer.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-            },
-            tmp / "model.pt",
-        )
+        blob = {"policy": model.policy.state_dict(), "torch_rng": torch.get_rng_state()}
+        blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
+        torch.save(blob, tmp / "model.pt")
         buf = model.replay_buffer
         arrays = _buffer_arrays(buf)
+        env_json, env_arrays = env_state(env)
+        eval_json, eval_arrays = env_state(eval_env)
+        arrays.update({f"env/{k}": v for k, v in env_arrays.items()})
+        arrays.update({f"eval_env/{k}": v for k, v in eval_arrays.items()})
         arrays["last_obs"] = np.asarray(model._last_obs)
         if model._last_original_obs is not None:
             arrays["last_original_obs"] = np.asarray(model._last_original_obs)
@@ -205,8 +243,9 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
             "ep_info_buffer": [{k: float(v) for k, v in info.items()} for info in (model.ep_info_buffer or [])],
             "rng": _global_rng_state(),
             "action_space_rng": _bitgen_state(model.action_space.np_random),
-            "env": env_state(env),
-            "eval_env": {"np_random": _bitgen_state(_layers(eval_env)[-1].np_random)},
+            "env": env_json,
+            "eval_env": eval_json,
+            "algo": {k: getattr(model, k) for k in ("_n_calls", "exploration_rate") if hasattr(model, k)},
             "run": extra,
         }
         _fsync_write(tmp / "state.json", json.dumps(state).encode())
@@ -234,15 +273,16 @@ def load_checkpoint(path: Path, model, env, eval_env, core) -> dict[str, Any]:
     if state.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: checkpoint version {state.get('version')!r}, this necsa reads {CHECKPOINT_VERSION}")
     blob = torch.load(path / "model.pt", weights_only=True)
-    policy = model.policy
-    policy.load_state_dict(blob["policy"])
-    policy.actor.optimizer.load_state_dict(blob["actor_optimizer"])
-    policy.critic.optimizer.load_state_dict(blob["critic_optimizer"])
+    model.policy.load_state_dict(blob["policy"])
+    for k, opt in _optimizers(model.policy).items():
+        opt.load_state_dict(blob[f"optimizer/{k}"])
     with np.load(path / "buffer.npz", allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
     buf = model.replay_buffer
     model._last_obs = arrays.pop("last_obs")
     model._last_original_obs = arrays.pop("last_original_obs", None)
+    env_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("env/")]}
+    eval_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("eval_env/")]}
     model._last_episode_starts = np.zeros(model.n_envs, dtype=bool)
     _restore_buffer(buf, arrays, state["buffer"]["pos"], state["buffer"]["full"])
     if core is not None:
@@ -255,9 +295,11 @@ def load_checkpoint(path: Path, model, env, eval_env, core) -> dict[str, Any]:
 
     model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
     model.ep_success_buffer = deque(maxlen=model._stats_window_size)
+    for k, v in state.get("algo", {}).items():
+        setattr(model, k, v)
     env.reset()
-    set_env_state(env, state["env"])
-    _layers(eval_env)[-1].np_random.bit_generator.state = state["eval_env"]["np_random"]
+    set_env_state(env, state["env"], env_arrays)
+    set_env_state(eval_env, state["eval_env"], eval_arrays)
     _set_global_rng_state(state["rng"])
     model.action_space.np_random.bit_generator.state = state["action_space_rng"]
     torch.set_rng_state(blob["torch_rng"])

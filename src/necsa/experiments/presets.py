@@ -1,8 +1,10 @@
-"""Per-task NECSA settings for the paper's MuJoCo tasks, with their sources (SPEC section 8).
+"""Per-task NECSA settings for the paper's MuJoCo tasks and Atari games, with their sources (SPEC section 8).
 
 ``authors`` (the default) are the effective values of the authors' code (lizhuo-1994/NECSA,
 ``scripts/*``), with their hidden factor 10 folded into epsilon (SPEC section 6). ``paper`` are the
-values stated in the paper's text. Tasks are the Gymnasium v5 versions of the authors' v2/v3 tasks.
+values stated in the paper's text. Tasks are the Gymnasium v5 versions of the authors' v2/v3 tasks
+and ``ALE/<Game>-v5`` for the authors' ``<Game>NoFrameskip-v4``. Atari runs abstract hidden
+features in [0, 1] (``obs_bound`` does not apply), projected from 64 to 24 dimensions.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ class TaskPreset:
     projection_dim: int | None
     epsilon: tuple[float, float, float]  # effective epsilon for order m = 1, 2, 3
     source: str
+    order: int = 3  # the default order m
 
     def epsilon_for(self, order: int) -> float:
         return self.epsilon[min(order, 3) - 1]
@@ -63,6 +66,22 @@ PRESETS: dict[str, dict[str, TaskPreset]] = {
         "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
 }
+
+
+_ATARI_AUTHORS = "authors' Rainbow scripts: grid 6, 64 -> 24, m = 1/2/3 with epsilon 0.1/0.5/1.0 (SPEC 8)"
+_ATARI_PAPER = "paper text: grid 5, epsilon 0.1 for all Atari games (SPEC 8)"
+for _game in ("Alien", "Breakout", "Enduro", "MsPacman", "Qbert", "SpaceInvaders"):
+    PRESETS[f"ALE/{_game}-v5"] = {
+        "authors": TaskPreset(
+            6,
+            1.0,
+            24,
+            (0.1, 0.5, 1.0),
+            _ATARI_AUTHORS + (", Alien m = 1" if _game == "Alien" else ""),
+            order=1 if _game == "Alien" else 3,
+        ),
+        "paper": TaskPreset(5, 1.0, 24, (0.1, 0.1, 0.1), _ATARI_PAPER, order=1 if _game == "Alien" else 3),
+    }
 
 
 def get_preset(env_id: str, preset: str = "authors") -> TaskPreset | None:

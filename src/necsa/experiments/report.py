@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from necsa.experiments.atari import is_atari
+
 __all__ = ["Run", "load_runs", "method_labels", "summarize", "write_report", "TD3_REFERENCE"]
 
 # TD3 test return at 1M steps (shared/ANCHORS.md): the TD3 authors' curves (sfujim/TD3, 10 seeds),
@@ -351,7 +353,12 @@ def normalized_scores(runs: list[Run], normalize: str = "anchors") -> tuple[dict
     tasks = [e for e in tasks if all((e, m) in groups for m in methods)]
     refs: dict[str, dict[str, float]] = {}
     for env in tasks:
-        rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return)]
+        # Atari NECSA runs log lives with clipped rewards: only the baselines' full games count there
+        rnd = [
+            r.random_return
+            for r in runs
+            if r.env == env and math.isfinite(r.random_return) and not (is_atari(env) and r.config.get("necsa", True))
+        ]
         random = float(np.mean(rnd)) if rnd else 0.0
         if normalize == "anchors":
             ref = TD3_REFERENCE.get(_task(env))

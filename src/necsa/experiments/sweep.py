@@ -137,8 +137,7 @@ def expand(
             for seed, on in itertools.product(seeds, necsa):
                 settings = dict(fixed, env=env, algo=algo, seed=seed, necsa=on)
                 settings.update({k: v for k, v in zip(names, values, strict=True) if on or k not in NECSA_ONLY})
-                config = TrainConfig(**settings)
-                config.validate()
+                config = TrainConfig(**settings).resolved()
                 name = run_name(config, names)
                 config.out = str(Path(out) / name)
                 configs.setdefault(name, config)  # a baseline is shared by the NECSA settings
@@ -171,9 +170,9 @@ def run_one(config: TrainConfig) -> str:
     try:
         (run_dir / "error.txt").unlink(missing_ok=True)
         if (run_dir / "config.json").exists():
-            recorded = _identity(load_config(run_dir))
-            if recorded != _identity(config):
-                diff = sorted(k for k in recorded if recorded[k] != _identity(config)[k])
+            recorded, wanted = _identity(load_config(run_dir)), _identity(config.resolved())
+            if recorded != wanted:
+                diff = sorted(k for k in recorded if recorded[k] != wanted[k])
                 raise ValueError(
                     f"{run_dir} holds a run with other settings ({', '.join(diff)} differ): "
                     "remove it or give the sweep another --out"

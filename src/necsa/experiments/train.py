@@ -25,12 +25,28 @@ from pathlib import Path
 import numpy as np
 
 from necsa import Necsa, __version__
+from necsa.experiments.atari import is_atari, make_atari_env
 from necsa.experiments.presets import get_preset
 
 __all__ = ["TrainConfig", "train", "resume", "build_core", "load_config"]
 
 # settings that may change when a run is resumed (they do not change what is computed)
 RESUME_OVERRIDES = ("quiet", "threads")
+
+# backbone settings per algorithm (SPEC section 8): the authors' TD3 for MuJoCo; for DQN the
+# authors' Atari settings (lr 1e-4, n-step 3, target update 500, batch 32, buffer 100k) with one
+# update every 4 env steps (Nature DQN) and epsilon 1 -> 0.05 over min(1M, steps / 10) steps, since
+# the authors' 1M-step schedule would leave a 100k-step run almost random
+BACKBONE_DEFAULTS: dict[str, dict] = {
+    "td3": dict(learning_rate=3e-4, batch_size=256, buffer_size=1_000_000, learning_starts=10_000, train_freq=1,
+                mode="state_action"),
+    "ddpg": dict(learning_rate=3e-4, batch_size=256, buffer_size=1_000_000, learning_starts=10_000, train_freq=1,
+                 mode="state_action"),
+    "dqn": dict(learning_rate=1e-4, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=4,
+                n_steps=3, target_update=500, mode="hidden"),
+}  # fmt: skip
+EVAL_EPSILON = 0.005  # Atari evaluation: epsilon-greedy, as the authors' eps_test
+HIDDEN_FEATURES = 64  # HiddenFeatures' width (the authors' Linear(3136, 64) + Sigmoid)
 
 EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
 EPISODE_COLUMNS = [
@@ -49,8 +65,9 @@ EPISODE_COLUMNS = [
 class TrainConfig:
     """Everything a run needs; ``config.json`` holds it so that the run can be repeated.
 
-    NECSA settings left at ``None`` come from the task's preset (``presets.py``).
-    Backbone hyperparameters follow SPEC section 8 (the authors' TD3 settings).
+    NECSA settings left at ``None`` come from the task's preset (``presets.py``); backbone settings
+    left at ``None`` from :data:`BACKBONE_DEFAULTS` for the algorithm (SPEC section 8), filled in by
+    :meth:`resolved` (``config.json`` records the resolved values).
     """
 
     env: str
@@ -61,20 +78,24 @@ class TrainConfig:
     necsa: bool = True
     preset: str = "authors"
     grid: int | None = None
-    order: int = 3
+    order: int | None = None
     epsilon: float | None = None
-    mode: str = "state_action"
+    mode: str | None = None
     revision: str = "episode"
     measure: str = "returns"
     projection_dim: int | None = None
     bounds: float | None = None
     eval_every: int = 5000
     eval_episodes: int = 10
-    learning_starts: int = 10_000
-    batch_size: int = 256
-    buffer_size: int = 1_000_000
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    learning_rate: float = 3e-4
+    learning_starts: int | None = None
+    batch_size: int | None = None
+    buffer_size: int | None = None
+    hidden_sizes: tuple[int, ...] = (256, 256)  # MLP backbones only
+    learning_rate: float | None = None
+    train_freq: int | None = None  # env steps per gradient step
+    n_steps: int | None = None  # n-step returns (DQN)
+    target_update: int | None = None  # env steps between target network updates (DQN)
+    exploration_steps: int | None = None  # DQN: epsilon-greedy 1 -> 0.05 over these steps
     gamma: float = 0.99
     tau: float = 0.005
     exploration_noise: float = 0.1
@@ -82,18 +103,49 @@ class TrainConfig:
     threads: int = 1
     quiet: bool = False
 
+    def resolved(self) -> TrainConfig:
+        """A copy with every backbone setting left at ``None`` set from :data:`BACKBONE_DEFAULTS`."""
+        self.validate()
+        values = dict(BACKBONE_DEFAULTS[self.algo])
+        if self.algo == "dqn":
+            values["exploration_steps"] = min(1_000_000, max(1, self.steps // 10))
+        preset = get_preset(self.env, self.preset)
+        values["order"] = preset.order if preset else 3
+        return dataclasses.replace(self, **{k: v for k, v in values.items() if getattr(self, k) is None})
+
     def validate(self) -> None:
         """Check the settings before anything is trained; messages say what to change."""
-        if self.algo not in ("td3", "ddpg"):
-            raise ValueError(f"--algo must be td3 or ddpg, got {self.algo!r}")
+        if self.algo not in BACKBONE_DEFAULTS:
+            raise ValueError(f"--algo must be one of {', '.join(BACKBONE_DEFAULTS)}, got {self.algo!r}")
+        atari = is_atari(self.env)
+        if atari != (self.algo == "dqn"):
+            raise ValueError(
+                f"{self.env} is an Atari game: use --algo dqn"
+                if atari
+                else f"--algo {self.algo} is for Atari games (ALE/Breakout-v5...): use td3 or ddpg on {self.env}"
+            )
+        if self.mode is not None and atari != (self.mode == "hidden"):
+            raise ValueError(
+                "Atari runs abstract hidden features: use --mode hidden (the default)"
+                if atari
+                else f"--mode hidden needs pixels (Atari); use state_action or state on {self.env}"
+            )
+        for name in ("learning_starts", "batch_size", "buffer_size", "train_freq", "n_steps", "target_update"):
+            v = getattr(self, name)
+            if v is not None and v < (0 if name == "learning_starts" else 1):
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be >= {0 if name == 'learning_starts' else 1}, got {v}"
+                )
+        if self.order is not None and self.order < 1:
+            raise ValueError(f"--order must be >= 1, got {self.order}")
         if self.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {self.steps}")
         if self.eval_every < 1 or self.eval_episodes < 1:
             raise ValueError("--eval-every and --eval-episodes must be >= 1")
         if self.checkpoint_every < 0:
             raise ValueError(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {self.checkpoint_every}")
-        if self.mode not in ("state_action", "state"):
-            raise ValueError(f"--mode must be state_action or state, got {self.mode!r}")
+        if self.mode not in (None, "state_action", "state", "hidden"):
+            raise ValueError(f"--mode must be state_action, state or hidden, got {self.mode!r}")
         if self.revision not in ("episode", "sample"):
             raise ValueError(f"--revision must be episode or sample, got {self.revision!r}")
         if self.measure not in ("returns", "q"):
@@ -112,9 +164,12 @@ class TrainConfig:
         return Path("runs") / f"{self.env}-{tag}-{self.seed}"
 
 
-def make_env(env_id: str):
+def make_env(env_id: str, training: bool = True):
+    """The task's env: a MuJoCo (or any Gymnasium) env as registered, Atari preprocessed (``atari.py``)."""
     import gymnasium as gym
 
+    if is_atari(env_id):
+        return make_atari_env(env_id, training)
     try:
         return gym.make(env_id)
     except gym.error.Error as e:
@@ -122,8 +177,17 @@ def make_env(env_id: str):
 
 
 def build_core(config: TrainConfig, env) -> Necsa:
-    """The NECSA core for this run: preset, then the config's overrides (SPEC section 8)."""
+    """The NECSA core for this run: preset, then the config's overrides (SPEC section 8).
+
+    """
+    config = config.resolved()
     preset = get_preset(config.env, config.preset)
+    grid = config.grid if config.grid is not None else (preset.grid if preset else 5)
+    epsilon = config.epsilon if config.epsilon is not None else (preset.epsilon_for(config.order) if preset else 1.0)
+    proj = config.projection_dim if config.projection_dim is not None else (preset.projection_dim if preset else None)
+    if config.mode == "hidden":  # HiddenFeatures: 64 values in [0, 1]
+        low, high = np.zeros(HIDDEN_FEATURES), np.ones(HIDDEN_FEATURES)
+        return Necsa(low, high, grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed)
     obs_space, act_space = env.observation_space, env.action_space
     obs_dim = int(np.prod(obs_space.shape))
     if config.bounds is not None:
@@ -147,9 +211,6 @@ def build_core(config: TrainConfig, env) -> Necsa:
         high = np.r_[obs_high, act_space.high.astype(np.float64).reshape(-1)]
     else:
         low, high = obs_low, obs_high
-    grid = config.grid if config.grid is not None else (preset.grid if preset else 5)
-    epsilon = config.epsilon if config.epsilon is not None else (preset.epsilon_for(config.order) if preset else 1.0)
-    proj = config.projection_dim if config.projection_dim is not None else (preset.projection_dim if preset else None)
     return Necsa(low, high, grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed)
 
 
@@ -197,7 +258,7 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     values = {k: v for k, v in record.items() if k in fields}
     values["hidden_sizes"] = tuple(values.get("hidden_sizes", (256, 256)))
-    return TrainConfig(**values)
+    return TrainConfig(**values).resolved()
 
 
 def is_finished(run_dir: str | os.PathLike) -> bool:
@@ -207,7 +268,7 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
 
 def train(config: TrainConfig) -> Path:
     """Train one run into a new run directory and return it."""
-    config.validate()
+    config = config.resolved()
     if (config.run_dir / "eval.csv").exists():
         raise ValueError(
             f"{config.run_dir} already holds a run: choose another --out, remove it, "
@@ -229,9 +290,7 @@ def resume(run_dir: str | os.PathLike, **overrides) -> Path:
         )
     config = load_config(run_dir)
     config.out = str(run_dir)
-    for k, v in overrides.items():
-        setattr(config, k, v)
-    config.validate()
+    config = dataclasses.replace(config, **overrides)
     if is_finished(run_dir):
         raise ValueError(f"{run_dir} is finished (summary.json exists): nothing to resume")
     return _run(config, resume=True)
@@ -250,21 +309,95 @@ def _count_rows(path: Path) -> int:
         return sum(1 for _ in f) - 1
 
 
+def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
+    """The SB3 algorithm of the run, with the NECSA replay buffer when NECSA is on."""
+    import torch
+    from stable_baselines3 import DDPG, DQN, TD3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from necsa.adapters.sb3 import NecsaNStepReplayBuffer, NecsaReplayBuffer
+
+    kwargs = dict(
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        train_freq=config.train_freq,
+        gradient_steps=1,
+        tensorboard_log=str(run_dir / "tb"),
+        seed=config.seed,
+        device="cpu",
+        verbose=0,
+    )
+    buffer_kwargs = {}
+    if core is not None:
+        buffer_kwargs = dict(necsa=core, mode=config.mode, revision=config.revision, measure=config.measure)
+    if config.algo == "dqn":
+        n_steps = config.n_steps
+        if core is not None:
+            kwargs["replay_buffer_class"] = NecsaNStepReplayBuffer if n_steps > 1 else NecsaReplayBuffer
+            kwargs["replay_buffer_kwargs"] = dict(
+                buffer_kwargs, **({"n_steps": n_steps, "gamma": config.gamma} if n_steps > 1 else {})
+            )
+        else:
+            kwargs["n_steps"] = n_steps
+        model = DQN(
+            "CnnPolicy",
+            env,
+            target_update_interval=config.target_update,
+            exploration_fraction=config.exploration_steps / config.steps,
+            exploration_initial_eps=1.0,
+            exploration_final_eps=0.05,
+            **kwargs,
+        )
+        if core is not None:
+            from necsa.adapters.features import HiddenFeatures
+
+            trunk = model.q_net.features_extractor.cnn
+            with torch.no_grad():
+                in_dim = int(trunk(torch.zeros(1, *env.observation_space.shape)).shape[1])
+            model.replay_buffer.feature_fn = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=config.seed)
+        return model
+    n_act = int(np.prod(env.action_space.shape))
+    kwargs.update(
+        tau=config.tau,
+        action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
+        policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
+    )
+    if core is not None:
+        kwargs["replay_buffer_class"] = NecsaReplayBuffer
+        kwargs["replay_buffer_kwargs"] = buffer_kwargs
+    if config.algo == "td3":
+        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, **kwargs)
+    else:
+        model = DDPG("MlpPolicy", env, **kwargs)
+    if core is not None and config.measure == "q":
+
+        def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                obs = torch.as_tensor(observations, dtype=torch.float32)
+                act = torch.as_tensor(actions, dtype=torch.float32)
+                return model.critic.q1_forward(obs, act).numpy().reshape(-1)
+
+        model.replay_buffer.value_fn = q_values
+    return model
+
+
 def _run(config: TrainConfig, resume: bool) -> Path:
     import torch
-    from stable_baselines3 import DDPG, TD3
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.noise import NormalActionNoise
     from tqdm import tqdm
 
-    from necsa.adapters.sb3 import NecsaReplayBuffer
     from necsa.experiments.checkpoint import check_env_savable, latest_checkpoint, load_checkpoint, save_checkpoint
 
     torch.set_num_threads(config.threads)
-    env = Monitor(make_env(config.env))
-    eval_env = Monitor(make_env(config.env))
+    atari = is_atari(config.env)
+    # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
+    env = make_env(config.env, training=True) if atari else Monitor(make_env(config.env))
+    eval_env = make_env(config.env, training=False) if atari else Monitor(make_env(config.env))
     if config.checkpoint_every:
         check_env_savable(env)
     core = build_core(config, env) if config.necsa else None
@@ -280,44 +413,15 @@ def _run(config: TrainConfig, resume: bool) -> Path:
         (run_dir / "config.json").write_text(json.dumps(record, indent=2))
         for name in ("eval.csv", "episodes.csv"):
             (run_dir / name).unlink(missing_ok=True)
-
-    n_act = int(np.prod(env.action_space.shape))
-    kwargs = dict(
-        learning_rate=config.learning_rate,
-        buffer_size=config.buffer_size,
-        learning_starts=config.learning_starts,
-        batch_size=config.batch_size,
-        tau=config.tau,
-        gamma=config.gamma,
-        train_freq=1,
-        gradient_steps=1,
-        action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
-        policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
-        tensorboard_log=str(run_dir / "tb"),
-        seed=config.seed,
-        device="cpu",
-        verbose=0,
-    )
-    if core is not None:
-        kwargs["replay_buffer_class"] = NecsaReplayBuffer
-        kwargs["replay_buffer_kwargs"] = dict(
-            necsa=core, mode=config.mode, revision=config.revision, measure=config.measure
-        )
-    if config.algo == "td3":
-        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, **kwargs)
-    else:
-        model = DDPG("MlpPolicy", env, **kwargs)
-    if core is not None and config.measure == "q":
-
-        def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                obs = torch.as_tensor(observations, dtype=torch.float32)
-                act = torch.as_tensor(actions, dtype=torch.float32)
-                return model.critic.q1_forward(obs, act).numpy().reshape(-1)
-
-        model.replay_buffer.value_fn = q_values
+    model = _build_model(config, env, core, run_dir)
     eval_env.reset(seed=config.seed + 10_000)
-    state = {"last_eval": float("nan"), "last_eval_step": -1, "wall_seconds": 0.0, "resumed_at": []}
+    state = {
+        "last_eval": float("nan"),
+        "last_eval_step": -1,
+        "wall_seconds": 0.0,
+        "resumed_at": [],
+        "checkpoint_step": 0,
+    }
     if checkpoint is not None:
         state.update(load_checkpoint(checkpoint, model, env, eval_env, core))
         state["resumed_at"] = [*state["resumed_at"], model.num_timesteps]
@@ -337,9 +441,13 @@ def _run(config: TrainConfig, resume: bool) -> Path:
     t0 = time.perf_counter()
 
     def evaluate(step: int) -> None:
+        if atari:  # epsilon-greedy 0.005 as the authors: a greedy policy can stall a game (no FIRE)
+            rate, model.exploration_rate = model.exploration_rate, EVAL_EPSILON
         returns, _ = evaluate_policy(
-            model, eval_env, n_eval_episodes=config.eval_episodes, deterministic=True, return_episode_rewards=True
+            model, eval_env, n_eval_episodes=config.eval_episodes, deterministic=not atari, return_episode_rewards=True
         )
+        if atari:
+            model.exploration_rate = rate
         r = np.asarray(returns, dtype=np.float64)
         eval_log.write({"step": step, "mean": r.mean(), "std": r.std(), "min": r.min(), "max": r.max()})
         model.logger.record("eval/mean_return", float(r.mean()))
@@ -353,17 +461,21 @@ def _run(config: TrainConfig, resume: bool) -> Path:
 
         def _on_rollout_end(self) -> None:
             # SB3 stores a step's transition after on_step, so NECSA's finished episodes are
-            # collected here, once the rollout (one step with train_freq=1) is in the buffer
+            # collected here, once the rollout (train_freq steps) is in the buffer
             step = self.num_timesteps
             if core is not None:
-                for rec in self.model.replay_buffer.pop_finished():
+                buf = self.model.replay_buffer
+                for rec in buf.pop_finished():
                     row = dataclasses.asdict(rec)
-                    row["step"] = step
+                    row["step"] = step - (buf.n_adds - rec.added) * buf.n_envs  # the step the episode ended
                     episode_log.write(row)
                     self.logger.record("necsa/patterns", rec.patterns)
                     self.logger.record("necsa/hit_rate", rec.hit_rate)
                     self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
-            if config.checkpoint_every and step % config.checkpoint_every == 0 and step < config.steps:
+            # rollouts are train_freq steps long: checkpoint at the first rollout end past each multiple
+            every = config.checkpoint_every
+            if every and step // every > state["checkpoint_step"] // every and step < config.steps:
+                state["checkpoint_step"] = step
                 extra = dict(state)
                 extra["wall_seconds"] += time.perf_counter() - t0
                 extra["eval_rows"] = _count_rows(run_dir / "eval.csv")
