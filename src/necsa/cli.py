@@ -202,7 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help=cmd_train.__doc__, description=cmd_train.__doc__)
     t.add_argument("--config", help="a TOML file with the same settings (flags override it)")
     t.add_argument("--env", help="Gymnasium task, e.g. Hopper-v5")
-    t.add_argument("--algo", choices=["td3", "ddpg", "dqn"], help="td3 or ddpg (MuJoCo, default td3), dqn (Atari)")
+    t.add_argument(
+        "--algo",
+        choices=["td3", "ddpg", "dqn", "rainbow"],
+        help="td3 or ddpg (MuJoCo, default td3), dqn or rainbow (Atari)",
+    )
     t.add_argument("--seed", type=int)
     t.add_argument("--steps", type=int, help="env steps (default 100000)")
     t.add_argument("--out", help="run directory (default runs/ENV-ALGO-SEED)")
@@ -243,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help=cmd_sweep.__doc__, description=cmd_sweep.__doc__)
     w.add_argument("--file", help="a TOML sweep file with the same keys ([set] and [fixed] tables); flags override it")
     w.add_argument("--env", nargs="+", help="tasks, e.g. Hopper-v5 Walker2d-v5")
-    w.add_argument("--algo", nargs="+", choices=["td3", "ddpg", "dqn"], help="backbones (default td3; Atari: dqn)")
+    w.add_argument("--algo", nargs="+", choices=["td3", "ddpg", "dqn", "rainbow"], help="backbones (default td3)")
     w.add_argument("--necsa", nargs="+", help="on, off or both (default: on off)")
     w.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default 0)")
     w.add_argument("--set", action="append", metavar="NAME=V1,V2", help="cross a setting, e.g. --set order=1,2,3")

@@ -136,3 +136,50 @@ def test_atari_settings_are_checked(capsys):
     assert "use --mode hidden" in capsys.readouterr().err
     assert main(["train", "--env", "ALE/NoSuchGame-v5", "--algo", "dqn", "--steps", "10", "--quiet"]) == 2
     assert "unknown Atari game" in capsys.readouterr().err
+
+
+def test_tianshou_buffer_revises_episodes_as_the_core_says():
+    from tianshou.data import Batch
+
+    from necsa.adapters.tianshou import NecsaPrioritizedReplayBuffer
+
+    make = lambda: Necsa(np.zeros(1), np.ones(1), grid=3, order=2, epsilon=0.5)  # noqa: E731
+    core, ref = make(), make()
+    buf = NecsaPrioritizedReplayBuffer(500, alpha=0.5, beta=0.4, necsa=core)
+    rng = np.random.default_rng(1)
+    episodes = []
+    for _ in range(12):
+        t = int(rng.integers(2, 15))
+        obs, rew = rng.uniform(0, 1, (t, 1)), rng.normal(size=t)
+        for i in range(t):
+            done = i == t - 1
+            buf.add(Batch(obs=obs[i], act=0, rew=rew[i], terminated=done, truncated=False, obs_next=obs[i], info={}))
+        episodes.append((obs, rew))
+    start = 0
+    for obs, rew in episodes:
+        revised = ref.process_episode(obs, rew)
+        np.testing.assert_allclose(buf.rew[start : start + len(rew)], revised)
+        np.testing.assert_allclose(buf.raw_rew[start : start + len(rew)], rew)
+        start += len(rew)
+    assert len(core.memory) == len(ref.memory) and len(buf.pop_finished()) == 12
+    assert (buf.rew[:start] != buf.raw_rew[:start]).any()
+
+
+def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):
+    killed = tmp_path / "rainbow"
+    argv = ["train", "--env", GAME, "--algo", "rainbow", "--steps", "2000", "--learning-starts", "1600"]
+    argv += ["--buffer-size", "3000", "--eval-every", "1000", "--eval-episodes", "1", "--checkpoint-every", "1000"]
+    kill_after_first_checkpoint([*argv, "--quiet", "--out", str(killed)], killed)
+    assert main(["train", "--resume", str(killed), "--quiet"]) == 0
+    evals = read_csv(killed / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [1000, 2000]  # no duplicated or missing evaluation rows
+    assert all(float(r["mean"]) == int(float(r["mean"])) >= 0 for r in evals)  # raw game scores
+    eps = read_csv(killed / "episodes.csv")
+    steps = [int(r["step"]) for r in eps]
+    assert steps == sorted(steps) and len(eps) >= 3
+    assert any(float(r["mean_abs_delta"]) > 0 for r in eps)
+    core = Necsa.load(killed / "necsa_memory.npz")
+    assert core.memory.n_episodes == len(eps)  # each finished life in the memory once, none twice
+    assert json.loads((killed / "summary.json").read_text())["resumed_at"] == [1000]
+    cfg = json.loads((killed / "config.json").read_text())
+    assert (cfg["algo"], cfg["learning_rate"], cfg["n_steps"], cfg["train_freq"]) == ("rainbow", 6.25e-5, 3, 10)

@@ -173,7 +173,7 @@ def test_ray_sweep(tmp_path):
     finally:
         ray.shutdown()
     runs = load_runs(out)
-    assert sorted(r.label for r in runs) == ["NECSA-TD3", "TD3"]
+    assert sorted(r.label for r in runs) == ["NECSA-TD3", "NECSA-TD3", "TD3", "TD3"]
     assert all(len(r.steps) == 2 for r in runs)
     assert [len(c.seeds) for c in summarize(runs)] == [2, 2]
 

@@ -18,7 +18,6 @@ Bootstrapping is untouched: SB3 still treats truncation as non-terminal through 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -26,27 +25,13 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
+from necsa.adapters.record import EpisodeRecord
 from necsa.core import Necsa
 
 __all__ = ["NecsaReplayBuffer", "NecsaNStepReplayBuffer", "EpisodeRecord"]
 
 Mode = Literal["state_action", "state", "hidden"]
 RevisionMode = Literal["episode", "sample"]
-
-
-@dataclass(frozen=True)
-class EpisodeRecord:
-    """What NECSA did with one finished episode (one row of a run's ``episodes.csv``)."""
-
-    env: int
-    length: int
-    raw_return: float
-    revised_return: float
-    patterns: int
-    mean_score: float
-    hit_rate: float
-    mean_abs_delta: float
-    added: int = 0  # the buffer's add() calls when the episode ended (to place it among env steps)
 
 
 class NecsaReplayBuffer(ReplayBuffer):

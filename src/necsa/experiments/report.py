@@ -353,12 +353,8 @@ def normalized_scores(runs: list[Run], normalize: str = "anchors") -> tuple[dict
     tasks = [e for e in tasks if all((e, m) in groups for m in methods)]
     refs: dict[str, dict[str, float]] = {}
     for env in tasks:
-        # Atari NECSA runs log lives with clipped rewards: only the baselines' full games count there
-        rnd = [
-            r.random_return
-            for r in runs
-            if r.env == env and math.isfinite(r.random_return) and not (is_atari(env) and r.config.get("necsa", True))
-        ]
+        # Atari runs log lives with clipped rewards, not game scores: their random score is taken as 0
+        rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
         random = float(np.mean(rnd)) if rnd else 0.0
         if normalize == "anchors":
             ref = TD3_REFERENCE.get(_task(env))

@@ -33,7 +33,7 @@ __all__ = ["TrainConfig", "train", "resume", "build_core", "load_config"]
 # settings that may change when a run is resumed (they do not change what is computed)
 RESUME_OVERRIDES = ("quiet", "threads")
 
-# backbone settings per algorithm (SPEC section 8): the authors' TD3 for MuJoCo; for DQN the
+# backbone settings per algorithm (SPEC section 8): the authors' TD3 for MuJoCo; for DQN and Rainbow the
 # authors' Atari settings (lr 1e-4, n-step 3, target update 500, batch 32, buffer 100k) with one
 # update every 4 env steps (Nature DQN) and epsilon 1 -> 0.05 over min(1M, steps / 10) steps, since
 # the authors' 1M-step schedule would leave a 100k-step run almost random
@@ -44,6 +44,9 @@ BACKBONE_DEFAULTS: dict[str, dict] = {
                  mode="state_action"),
     "dqn": dict(learning_rate=1e-4, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=4,
                 n_steps=3, target_update=500, mode="hidden"),
+    # Rainbow: the authors' lr 6.25e-5 and one update per 10 env steps (10 envs, 0.1 update per step)
+    "rainbow": dict(learning_rate=6.25e-5, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=10,
+                    n_steps=3, target_update=500, mode="hidden"),
 }  # fmt: skip
 EVAL_EPSILON = 0.005  # Atari evaluation: epsilon-greedy, as the authors' eps_test
 HIDDEN_FEATURES = 64  # HiddenFeatures' width (the authors' Linear(3136, 64) + Sigmoid)
@@ -107,7 +110,7 @@ class TrainConfig:
         """A copy with every backbone setting left at ``None`` set from :data:`BACKBONE_DEFAULTS`."""
         self.validate()
         values = dict(BACKBONE_DEFAULTS[self.algo])
-        if self.algo == "dqn":
+        if self.algo in ("dqn", "rainbow"):
             values["exploration_steps"] = min(1_000_000, max(1, self.steps // 10))
         preset = get_preset(self.env, self.preset)
         values["order"] = preset.order if preset else 3
@@ -118,9 +121,9 @@ class TrainConfig:
         if self.algo not in BACKBONE_DEFAULTS:
             raise ValueError(f"--algo must be one of {', '.join(BACKBONE_DEFAULTS)}, got {self.algo!r}")
         atari = is_atari(self.env)
-        if atari != (self.algo == "dqn"):
+        if atari != (self.algo in ("dqn", "rainbow")):
             raise ValueError(
-                f"{self.env} is an Atari game: use --algo dqn"
+                f"{self.env} is an Atari game: use --algo dqn or rainbow"
                 if atari
                 else f"--algo {self.algo} is for Atari games (ALE/Breakout-v5...): use td3 or ddpg on {self.env}"
             )
@@ -177,9 +180,7 @@ def make_env(env_id: str, training: bool = True):
 
 
 def build_core(config: TrainConfig, env) -> Necsa:
-    """The NECSA core for this run: preset, then the config's overrides (SPEC section 8).
-
-    """
+    """The NECSA core for this run: preset, then the config's overrides (SPEC section 8)."""
     config = config.resolved()
     preset = get_preset(config.env, config.preset)
     grid = config.grid if config.grid is not None else (preset.grid if preset else 5)
@@ -220,7 +221,7 @@ class _CsvLog:
     def __init__(self, path: Path, columns: list[str]) -> None:
         new = not path.exists()
         self._f = path.open("a", newline="")
-        self._w = csv.writer(self._f)
+        self._w = csv.writer(self._f, lineterminator="\n")
         self.columns = columns
         if new:
             self._w.writerow(columns)
@@ -298,9 +299,13 @@ def resume(run_dir: str | os.PathLike, **overrides) -> Path:
 
 def _truncate_csv(path: Path, rows: int) -> None:
     """Keep the header and the first ``rows`` rows (atomically)."""
-    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+    lines = []
+    if path.exists():
+        with path.open(newline="") as f:
+            lines = f.readlines()
     tmp = path.with_suffix(".csv.tmp")
-    tmp.write_text("".join(lines[: rows + 1]))
+    with tmp.open("w", newline="") as f:
+        f.write("".join(lines[: rows + 1]))
     os.replace(tmp, path)
 
 
@@ -384,23 +389,10 @@ def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
     return model
 
 
-def _run(config: TrainConfig, resume: bool) -> Path:
-    import torch
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-    from tqdm import tqdm
+def _start_run(config: TrainConfig, core: Necsa | None, resume: bool) -> tuple[Path, Path | None]:
+    """The run directory and the checkpoint to resume from (None: start at step 0, config.json written)."""
+    from necsa.experiments.checkpoint import latest_checkpoint
 
-    from necsa.experiments.checkpoint import check_env_savable, latest_checkpoint, load_checkpoint, save_checkpoint
-
-    torch.set_num_threads(config.threads)
-    atari = is_atari(config.env)
-    # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
-    env = make_env(config.env, training=True) if atari else Monitor(make_env(config.env))
-    eval_env = make_env(config.env, training=False) if atari else Monitor(make_env(config.env))
-    if config.checkpoint_every:
-        check_env_savable(env)
-    core = build_core(config, env) if config.necsa else None
     run_dir = config.run_dir
     checkpoint = latest_checkpoint(run_dir) if resume else None
     if resume and checkpoint is None:
@@ -413,6 +405,50 @@ def _run(config: TrainConfig, resume: bool) -> Path:
         (run_dir / "config.json").write_text(json.dumps(record, indent=2))
         for name in ("eval.csv", "episodes.csv"):
             (run_dir / name).unlink(missing_ok=True)
+    return run_dir, checkpoint
+
+
+def _finish_run(run_dir: Path, config: TrainConfig, state: dict, t0: float, core: Necsa | None, save_policy) -> Path:
+    """Write the final policy, memory and ``summary.json`` (last: it marks the run finished)."""
+    save_policy(run_dir / "policy.pt")
+    if core is not None:
+        core.save(run_dir / "necsa_memory.npz")
+    summary = {
+        "steps": config.steps,
+        "wall_seconds": state["wall_seconds"] + time.perf_counter() - t0,
+        "final_eval_mean": state["last_eval"],
+        "patterns": len(core.memory) if core else 0,
+        "resumed_at": state["resumed_at"],
+    }
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, run_dir / "summary.json")
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
+    return run_dir
+
+
+def _run(config: TrainConfig, resume: bool) -> Path:
+    if config.algo == "rainbow":
+        from necsa.experiments.rainbow import run_rainbow
+
+        return run_rainbow(config, resume)
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from tqdm import tqdm
+
+    from necsa.experiments.checkpoint import check_env_savable, load_checkpoint, save_checkpoint
+
+    torch.set_num_threads(config.threads)
+    atari = is_atari(config.env)
+    # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
+    env = make_env(config.env, training=True) if atari else Monitor(make_env(config.env))
+    eval_env = make_env(config.env, training=False) if atari else Monitor(make_env(config.env))
+    if config.checkpoint_every:
+        check_env_savable(env)
+    core = build_core(config, env) if config.necsa else None
+    run_dir, checkpoint = _start_run(config, core, resume)
     model = _build_model(config, env, core, run_dir)
     eval_env.reset(seed=config.seed + 10_000)
     state = {
@@ -421,6 +457,8 @@ def _run(config: TrainConfig, resume: bool) -> Path:
         "wall_seconds": 0.0,
         "resumed_at": [],
         "checkpoint_step": 0,
+        "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
+        "open_length": [0],
     }
     if checkpoint is not None:
         state.update(load_checkpoint(checkpoint, model, env, eval_env, core))
@@ -484,23 +522,18 @@ def _run(config: TrainConfig, resume: bool) -> Path:
 
         def _on_step(self) -> bool:
             step = self.num_timesteps
-            if core is None:
-                for info in self.locals.get("infos", []):
-                    ep = info.get("episode")
-                    if ep is not None:
-                        g = float(ep["r"])
+            if core is None:  # the learner's episodes, as a NECSA buffer would see them (Atari: lives)
+                rewards, dones = self.locals["rewards"], self.locals["dones"]
+                for i, (r, done) in enumerate(zip(rewards, dones, strict=True)):
+                    state["open_return"][i] += float(r)
+                    state["open_length"][i] += 1
+                    if done:
+                        g = state["open_return"][i]
                         episode_log.write(
-                            {
-                                "step": step,
-                                "raw_return": g,
-                                "revised_return": g,
-                                "length": int(ep["l"]),
-                                "patterns": 0,
-                                "mean_score": 0.0,
-                                "hit_rate": 0.0,
-                                "mean_abs_delta": 0.0,
-                            }
-                        )
+                            dict(step=step, raw_return=g, revised_return=g, length=state["open_length"][i],
+                                 patterns=0, mean_score=0.0, hit_rate=0.0, mean_abs_delta=0.0)
+                        )  # fmt: skip
+                        state["open_return"][i], state["open_length"][i] = 0.0, 0
             if step % config.eval_every == 0:
                 evaluate(step)
             bar.update(1)
@@ -526,18 +559,4 @@ def _run(config: TrainConfig, resume: bool) -> Path:
         eval_log.close()
         episode_log.close()
     model.policy.set_training_mode(False)
-    torch.save(model.policy.state_dict(), run_dir / "policy.pt")
-    if core is not None:
-        core.save(run_dir / "necsa_memory.npz")
-    summary = {
-        "steps": config.steps,
-        "wall_seconds": state["wall_seconds"] + time.perf_counter() - t0,
-        "final_eval_mean": state["last_eval"],
-        "patterns": len(core.memory) if core else 0,
-        "resumed_at": state["resumed_at"],
-    }
-    tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, run_dir / "summary.json")
-    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
-    return run_dir
+    return _finish_run(run_dir, config, state, t0, core, lambda path: torch.save(model.policy.state_dict(), path))
