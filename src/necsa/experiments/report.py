@@ -92,6 +92,19 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _recorded_config(run_dir: Path) -> dict[str, Any]:
+    """A run's settings as this version resolves them: runs recorded before a setting existed get its default."""
+    import dataclasses
+
+    from necsa.experiments.train import load_config
+
+    raw = json.loads((run_dir / "config.json").read_text())
+    config = dataclasses.asdict(load_config(run_dir))
+    config["hidden_sizes"] = list(config["hidden_sizes"])
+    config["necsa_core"], config["versions"] = raw.get("necsa_core"), raw.get("versions")
+    return config
+
+
 def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list[Run]:
     """Every run directory under ``root`` (``root`` itself may be one)."""
     root = Path(root)
@@ -108,7 +121,7 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
         rows = _read_csv(d / "eval.csv")
         if not rows:
             continue
-        config = json.loads(cfg.read_text())
+        config = _recorded_config(d)
         random_return = math.nan
         if (d / "episodes.csv").exists():
             starts = int(config.get("learning_starts", 0))
