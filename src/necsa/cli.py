@@ -70,7 +70,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train NECSA-TD3/DDPG (or the plain baseline with --no-necsa) on a MuJoCo task."""
+    """Train NECSA (or the plain baseline with --no-necsa): TD3/DDPG on MuJoCo, DQN/Rainbow on Atari."""
     import dataclasses
     import tomllib
 
@@ -209,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--seed", type=int)
     t.add_argument("--steps", type=int, help="env steps (default 100000)")
-    t.add_argument("--out", help="run directory (default runs/ENV-ALGO-SEED)")
+    t.add_argument("--out", help="run directory (default runs/ENV-[necsa-]ALGO-SEED)")
     t.add_argument("--no-necsa", dest="necsa", action="store_const", const=False, help="the plain baseline")
     t.add_argument("--preset", help="authors (default: the authors' effective values) or paper")
     t.add_argument("--grid", type=int)

@@ -15,6 +15,7 @@ from necsa import Necsa  # noqa: E402
 from necsa.adapters.features import HiddenFeatures  # noqa: E402
 from necsa.cli import main  # noqa: E402
 from necsa.experiments.atari import make_atari_env  # noqa: E402
+from necsa.experiments.report import write_report  # noqa: E402
 from necsa.experiments.train import TrainConfig, build_core, train  # noqa: E402
 from tests.experiments.test_train import kill_after_first_checkpoint, read_csv, same_policy  # noqa: E402
 
@@ -118,6 +119,12 @@ def test_necsa_dqn_run_and_resume_after_sigkill(tmp_path):
     assert (cfg["mode"], cfg["n_steps"], cfg["target_update"], cfg["learning_rate"]) == ("hidden", 3, 500, 1e-4)
     core = Necsa.load(whole / "necsa_memory.npz")
     assert core.dim == 64 and core.config.projection_dim == 24
+    report = write_report(tmp_path, tmp_path / "report", reps=100)  # Atari runs read like MuJoCo runs
+    assert (
+        report["table"][0]["method"] == "NECSA-DQN"
+        and (tmp_path / "report" / "curves_ALE_SpaceInvaders-v5.png").exists()
+    )
+    assert "no TD3 reference" in report["normalization"]["per_task"][GAME]["skipped"]
 
     killed = tmp_path / "killed"
     argv = ["train", "--env", GAME, "--algo", "dqn", "--steps", "2000", "--learning-starts", "1600"]
@@ -183,3 +190,17 @@ def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):
     assert json.loads((killed / "summary.json").read_text())["resumed_at"] == [1000]
     cfg = json.loads((killed / "config.json").read_text())
     assert (cfg["algo"], cfg["learning_rate"], cfg["n_steps"], cfg["train_freq"]) == ("rainbow", 6.25e-5, 3, 10)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--algo", "dqn", "--revision", "sample"], "works with 1-step returns only"),
+        (["--algo", "rainbow", "--revision", "sample", "--n-steps", "1"], "not supported with rainbow"),
+        (["--algo", "dqn", "--measure", "q"], "needs a critic"),
+    ],
+)
+def test_unsupported_combinations_fail_before_training(tmp_path, capsys, extra, message):
+    assert main(["train", "--env", GAME, "--steps", "10", "--quiet", "--out", str(tmp_path / "r"), *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -181,7 +181,8 @@ def _load(path: Path, algorithm, buffer, core) -> tuple[int, dict]:
     with np.load(path / "buffer.npz", allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
     buffer._meta = _unflatten({k.removeprefix("meta/"): v for k, v in arrays.items() if k.startswith("meta/")})
-    buffer.weight._value[:] = arrays["weight"]
+    tree = {k: v for k, v in vars(buffer.weight).items() if k != "_min"}
+    buffer.weight.__setstate__(dict(tree, _value=arrays["weight"]))  # rebuilds the min tree too
     if "raw_rew" in arrays:
         buffer.raw_rew[:] = arrays["raw_rew"]
         buffer.n_adds = state["n_adds"]

@@ -342,11 +342,16 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        path = out / f"curves_{env}.png"
+        path = out / f"curves_{_file(env)}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def _file(env: str) -> str:
+    """An env id as part of a file name (``ALE/Breakout-v5`` -> ``ALE_Breakout-v5``)."""
+    return env.replace("/", "_")
 
 
 def _task(env: str) -> str:
@@ -357,30 +362,33 @@ def normalized_scores(runs: list[Run], normalize: str = "anchors") -> tuple[dict
     """Per method a (runs, tasks) matrix of normalised final returns, on the tasks every method has.
 
     Each method gets the same number of runs per task (the smallest, seeds in order), as rliable needs.
+    Tasks that cannot be normalised (no reference) are left out; ``refs[task]["skipped"]`` says why.
     """
     if normalize not in ("anchors", "runs"):
         raise ValueError(f"--normalize must be anchors or runs, got {normalize!r}")
     groups = _groups(runs)
     methods = sorted({m for _, m in groups})
-    tasks = sorted({e for e, _ in groups})
-    tasks = [e for e in tasks if all((e, m) in groups for m in methods)]
-    refs: dict[str, dict[str, float]] = {}
-    for env in tasks:
+    refs: dict[str, dict[str, Any]] = {}
+    tasks = []
+    for env in sorted({e for e, _ in groups}):
+        if not all((env, m) in groups for m in methods):
+            refs[env] = {"skipped": "not every method has runs of this task"}
+            continue
         # Atari runs log lives with clipped rewards, not game scores: their random score is taken as 0
         rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
         random = float(np.mean(rnd)) if rnd else 0.0
         if normalize == "anchors":
             ref = TD3_REFERENCE.get(_task(env))
-            if ref is None:
-                raise ValueError(f"no TD3 reference return for {env}: use --normalize runs")
+            why = "no TD3 reference return (use --normalize runs)"
         else:
             base = [r.final() for r in runs if r.env == env and not r.config.get("necsa", True)]
-            if not base:
-                raise ValueError(f"--normalize runs needs baseline (--necsa off) runs of {env}")
-            ref = float(np.mean(base))
-        if ref == random:
-            raise ValueError(f"{env}: the reference return equals the random return; cannot normalise")
+            ref = float(np.mean(base)) if base else None
+            why = "no baseline (--necsa off) runs"
+        if ref is None or ref == random:
+            refs[env] = {"skipped": why if ref is None else "the reference return equals the random return"}
+            continue
         refs[env] = {"random": random, "reference": ref}
+        tasks.append(env)
     if not tasks:
         return {}, [], refs
     n = min(len(groups[(e, m)]) for e in tasks for m in methods)
@@ -518,7 +526,7 @@ def plot_ablations(abl: list[dict[str, Any]], runs: list[Run], out: Path) -> lis
         ax.set_title(f"{a['env']}: NECSA against {a['setting']}")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        path = out / f"ablation_{a['env']}_{a['setting']}.png"
+        path = out / f"ablation_{_file(a['env'])}_{a['setting']}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         paths.append(path)
@@ -571,7 +579,7 @@ def plot_density(density: list[dict[str, Any]], out: Path) -> list[Path]:
         ax.set_title(f"{env}: pattern visit density")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        path = out / f"density_{env}.png"
+        path = out / f"density_{_file(env)}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         paths.append(path)

@@ -103,7 +103,7 @@ def _fmt(v: Any) -> str:
 
 def run_name(config: TrainConfig, named: Sequence[str]) -> str:
     """``ENV-[necsa-]ALGO[-key=value ...]-SEED``, with the ``--set`` settings that apply to the run."""
-    parts = [config.env, f"necsa-{config.algo}" if config.necsa else config.algo]
+    parts = [config.env.replace("/", "_"), f"necsa-{config.algo}" if config.necsa else config.algo]
     for k in named:
         if config.necsa or k not in NECSA_ONLY:
             parts.append(f"{k}={_fmt(getattr(config, k))}")

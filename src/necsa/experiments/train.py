@@ -114,7 +114,9 @@ class TrainConfig:
             values["exploration_steps"] = min(1_000_000, max(1, self.steps // 10))
         preset = get_preset(self.env, self.preset)
         values["order"] = preset.order if preset else 3
-        return dataclasses.replace(self, **{k: v for k, v in values.items() if getattr(self, k) is None})
+        out = dataclasses.replace(self, **{k: v for k, v in values.items() if getattr(self, k) is None})
+        out.validate()
+        return out
 
     def validate(self) -> None:
         """Check the settings before anything is trained; messages say what to change."""
@@ -153,6 +155,12 @@ class TrainConfig:
             raise ValueError(f"--revision must be episode or sample, got {self.revision!r}")
         if self.measure not in ("returns", "q"):
             raise ValueError(f"--measure must be returns or q, got {self.measure!r}")
+        if self.measure == "q" and atari:
+            raise ValueError("--measure q needs a critic Q(s, a): it is for td3 and ddpg")
+        if self.revision == "sample" and (self.n_steps or 1) > 1:
+            raise ValueError("--revision sample works with 1-step returns only: add --n-steps 1 or use episode")
+        if self.revision == "sample" and self.algo == "rainbow":
+            raise ValueError("--revision sample is not supported with rainbow (Tianshou): use --revision episode")
         if self.epsilon is not None and not (math.isfinite(self.epsilon) and self.epsilon >= 0):
             raise ValueError(f"--epsilon must be a finite number >= 0, got {self.epsilon}")
         if self.bounds is not None and not (math.isfinite(self.bounds) and self.bounds > 0):
@@ -164,7 +172,7 @@ class TrainConfig:
         if self.out:
             return Path(self.out)
         tag = f"necsa-{self.algo}" if self.necsa else self.algo
-        return Path("runs") / f"{self.env}-{tag}-{self.seed}"
+        return Path("runs") / f"{self.env.replace('/', '_')}-{tag}-{self.seed}"
 
 
 def make_env(env_id: str, training: bool = True):
