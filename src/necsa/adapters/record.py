@@ -20,3 +20,18 @@ class EpisodeRecord:
     hit_rate: float
     mean_abs_delta: float
     added: int = 0  # the buffer's add() calls when the episode ended (to place it among env steps)
+
+    @classmethod
+    def of(cls, rev, necsa, env: int, added: int) -> EpisodeRecord:
+        """The record of a :class:`~necsa.core.Revision` just processed by ``necsa``."""
+        return cls(
+            env=env,
+            length=int(rev.revised.shape[0]),
+            raw_return=rev.episode_return,
+            revised_return=float(rev.revised.sum()),
+            patterns=len(necsa.memory),
+            mean_score=necsa.memory.mean_score,
+            hit_rate=rev.hit_rate,
+            mean_abs_delta=rev.mean_abs_delta,
+            added=added,
+        )

@@ -212,19 +212,7 @@ class NecsaReplayBuffer(ReplayBuffer):
             with_key = with_key[with_key < n]
             self.pattern_keys[pos[with_key], env] = rev.keys[with_key]
             self.has_key[pos[with_key], env] = True
-        self.finished.append(
-            EpisodeRecord(
-                env=env,
-                length=t,
-                raw_return=rev.episode_return,
-                revised_return=float(rev.revised.sum()),
-                patterns=len(self.necsa.memory),
-                mean_score=self.necsa.memory.mean_score,
-                hit_rate=rev.hit_rate,
-                mean_abs_delta=rev.mean_abs_delta,
-                added=self.n_adds,
-            )
-        )
+        self.finished.append(EpisodeRecord.of(rev, self.necsa, env=env, added=self.n_adds))
 
     # --------------------------------------------------------------------------- checkpoints
     @property

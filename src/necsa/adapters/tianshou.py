@@ -69,19 +69,7 @@ class NecsaTianshouMixin:
         x = obs.reshape(len(ptrs), -1) if self.feature_fn is None else self.feature_fn(obs)
         rev = self.necsa.process(np.asarray(x, dtype=np.float64), rews)
         self.rew[ptrs] = rev.revised
-        self.finished.append(
-            EpisodeRecord(
-                env=0,
-                length=len(ptrs),
-                raw_return=rev.episode_return,
-                revised_return=float(rev.revised.sum()),
-                patterns=len(self.necsa.memory),
-                mean_score=self.necsa.memory.mean_score,
-                hit_rate=rev.hit_rate,
-                mean_abs_delta=rev.mean_abs_delta,
-                added=self.n_adds,
-            )
-        )
+        self.finished.append(EpisodeRecord.of(rev, self.necsa, env=0, added=self.n_adds))
 
     def drop_open_episode(self) -> None:
         """Forget the open episode (a resumed run restarts its env); its slots keep raw rewards."""

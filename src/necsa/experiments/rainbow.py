@@ -32,13 +32,14 @@ from necsa.experiments.train import (
     EVAL_EPSILON,
     HIDDEN_FEATURES,
     TrainConfig,
-    _count_rows,
     _CsvLog,
     _finish_run,
     _start_run,
     _truncate_csv,
     build_core,
+    checkpoint_due,
     make_env,
+    new_run_state,
 )
 
 __all__ = ["run_rainbow"]
@@ -219,13 +220,7 @@ def run_rainbow(config: TrainConfig, resume: bool) -> Path:
     run_dir, checkpoint = _start_run(config, core, resume)
     algorithm, buffer, train_collector, test_collector = _build(config, core)
     policy = algorithm.policy
-    state = {
-        "last_eval": float("nan"),
-        "last_eval_step": -1,
-        "wall_seconds": 0.0,
-        "resumed_at": [],
-        "checkpoint_step": 0,
-    }
+    state = new_run_state()
     step = 0
     if checkpoint is not None:
         step, extra = _load(checkpoint, algorithm, buffer, core)
@@ -282,12 +277,8 @@ def run_rainbow(config: TrainConfig, resume: bool) -> Path:
             if core is not None:
                 post["patterns"] = len(core.memory)
             bar.set_postfix(post, refresh=False)
-            every = config.checkpoint_every
-            if every and step // every > state["checkpoint_step"] // every and step < config.steps:
-                state["checkpoint_step"] = step
-                extra = dict(state, wall_seconds=state["wall_seconds"] + time.perf_counter() - t0)
-                extra["eval_rows"] = _count_rows(run_dir / "eval.csv")
-                extra["episode_rows"] = _count_rows(run_dir / "episodes.csv")
+            extra = checkpoint_due(config, state, step, t0)
+            if extra is not None:
                 _save(run_dir, step, algorithm, buffer, core, extra)
         if state["last_eval_step"] != config.steps:
             evaluate(config.steps)

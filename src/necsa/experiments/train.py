@@ -416,6 +416,35 @@ def _start_run(config: TrainConfig, core: Necsa | None, resume: bool) -> tuple[P
     return run_dir, checkpoint
 
 
+def new_run_state() -> dict:
+    """The run's own bookkeeping, saved in its checkpoints."""
+    return {
+        "last_eval": float("nan"),
+        "last_eval_step": -1,
+        "wall_seconds": 0.0,
+        "resumed_at": [],
+        "checkpoint_step": 0,
+        "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
+        "open_length": [0],
+    }
+
+
+def checkpoint_due(config: TrainConfig, state: dict, step: int, t0: float) -> dict | None:
+    """The bookkeeping to save if a checkpoint is due at ``step``, else None.
+
+    Steps come in chunks of ``train_freq``: a checkpoint is taken at the first chunk end past each
+    multiple of ``checkpoint_every`` (never at the last step: the finished run needs none).
+    """
+    every = config.checkpoint_every
+    if not every or step // every <= state["checkpoint_step"] // every or step >= config.steps:
+        return None
+    state["checkpoint_step"] = step
+    extra = dict(state, wall_seconds=state["wall_seconds"] + time.perf_counter() - t0)
+    extra["eval_rows"] = _count_rows(config.run_dir / "eval.csv")
+    extra["episode_rows"] = _count_rows(config.run_dir / "episodes.csv")
+    return extra
+
+
 def _finish_run(run_dir: Path, config: TrainConfig, state: dict, t0: float, core: Necsa | None, save_policy) -> Path:
     """Write the final policy, memory and ``summary.json`` (last: it marks the run finished)."""
     save_policy(run_dir / "policy.pt")
@@ -459,15 +488,7 @@ def _run(config: TrainConfig, resume: bool) -> Path:
     run_dir, checkpoint = _start_run(config, core, resume)
     model = _build_model(config, env, core, run_dir)
     eval_env.reset(seed=config.seed + 10_000)
-    state = {
-        "last_eval": float("nan"),
-        "last_eval_step": -1,
-        "wall_seconds": 0.0,
-        "resumed_at": [],
-        "checkpoint_step": 0,
-        "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
-        "open_length": [0],
-    }
+    state = new_run_state()
     if checkpoint is not None:
         state.update(load_checkpoint(checkpoint, model, env, eval_env, core))
         state["resumed_at"] = [*state["resumed_at"], model.num_timesteps]
@@ -518,14 +539,8 @@ def _run(config: TrainConfig, resume: bool) -> Path:
                     self.logger.record("necsa/patterns", rec.patterns)
                     self.logger.record("necsa/hit_rate", rec.hit_rate)
                     self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
-            # rollouts are train_freq steps long: checkpoint at the first rollout end past each multiple
-            every = config.checkpoint_every
-            if every and step // every > state["checkpoint_step"] // every and step < config.steps:
-                state["checkpoint_step"] = step
-                extra = dict(state)
-                extra["wall_seconds"] += time.perf_counter() - t0
-                extra["eval_rows"] = _count_rows(run_dir / "eval.csv")
-                extra["episode_rows"] = _count_rows(run_dir / "episodes.csv")
+            extra = checkpoint_due(config, state, step, t0)
+            if extra is not None:
                 save_checkpoint(run_dir, self.model, env, eval_env, core, extra)
 
         def _on_step(self) -> bool:
