@@ -258,12 +258,15 @@ def run_sweep(
             todo.append(c)
     bar = tqdm(total=len(configs), initial=len(status), disable=not progress, unit="run", desc="sweep")
 
+    shown: list = [None]
+
     def show(running: int) -> None:
-        bar.set_postfix(
-            running=running,
-            done=sum(s in ("finished", "skipped") for s in status.values()),
-            failed=len([s for s in status.values() if s in ("failed", "busy")]),
-        )
+        """Update the bar's counts when they change (a log file gets a line per change, not per poll)."""
+        done = sum(s in ("finished", "skipped") for s in status.values())
+        failed = sum(s in ("failed", "busy") for s in status.values())
+        if (running, done, failed) != shown[0]:
+            shown[0] = (running, done, failed)
+            bar.set_postfix(running=running, done=done, failed=failed)
 
     show(0)
     try:
