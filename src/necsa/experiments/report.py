@@ -626,6 +626,9 @@ def write_report(
     md.append(markdown_table(cells, at))
     if agg:
         md.append(f"\n## Aggregates over {', '.join(tasks)} (normalised final return, {normalize})\n")
+        few = min(a["runs_per_task"] for a in agg.values() if isinstance(a, dict) and "runs_per_task" in a)
+        if few < 3:
+            md.append(f"\n{few} run(s) per task and method: the intervals below say little.\n\n")
         md.append("| method | runs per task | IQM [95% CI] | mean [95% CI] |\n|---|---|---|---|\n")
         for m in sorted(scores):
             a = agg[m]
