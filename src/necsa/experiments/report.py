@@ -166,8 +166,11 @@ def method_labels(runs: list[Run]) -> None:
 
     from necsa.experiments.train import TrainConfig
 
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
-    defaults["hidden_sizes"] = [256, 256]
+    def defaults(r: Run) -> dict[str, str]:  # what `necsa train` would use for this task and backbone
+        d = dataclasses.asdict(TrainConfig(env=r.env, algo=r.config["algo"], steps=r.config["steps"]).resolved())
+        d["hidden_sizes"] = list(d["hidden_sizes"])
+        return {k: json.dumps(v) for k, v in d.items()}
+
     kinds: dict[str, list[Run]] = defaultdict(list)
     for r in runs:
         kinds[_base(r.config)].append(r)
@@ -179,17 +182,14 @@ def method_labels(runs: list[Run]) -> None:
             - {"necsa_core", "versions", "necsa", "algo"}
             - (set() if necsa else _NECSA_ONLY)
         )
-        shown = {}
-        for k in keys:
-            values = {json.dumps(r.config.get(k)) for r in group}
-            if len(values) > 1:
-                default = json.dumps(defaults.get(k))
-                shown[k] = default if default in values else None
+        varying = [k for k in keys if len({json.dumps(r.config.get(k)) for r in group}) > 1]
+        at_default = {k: any(json.dumps(r.config.get(k)) == defaults(r).get(k) for r in group) for k in varying}
         for r in group:
+            d = defaults(r)
             diff = [
                 f"{k}={_fmt(r.config.get(k))}"
-                for k, default in shown.items()
-                if default is None or json.dumps(r.config.get(k)) != default
+                for k in varying
+                if not at_default[k] or json.dumps(r.config.get(k)) != d.get(k)
             ]
             r.label = f"{kind} ({', '.join(diff)})" if diff else kind
 
