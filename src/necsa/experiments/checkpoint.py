@@ -147,7 +147,7 @@ def _bitgen_state(gen: np.random.Generator) -> dict:
 
 
 # ----------------------------------------------------------------------------------------- RNGs
-def _global_rng_state() -> dict[str, Any]:
+def global_rng_state() -> dict[str, Any]:
     name, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 (SB3 uses the global RNG)
     py = random.getstate()
     return {
@@ -156,7 +156,7 @@ def _global_rng_state() -> dict[str, Any]:
     }
 
 
-def _set_global_rng_state(state: dict[str, Any]) -> None:
+def set_global_rng_state(state: dict[str, Any]) -> None:
     name, keys, pos, has_gauss, gauss = state["numpy"]
     np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))  # noqa: NPY002
     v, internal, g = state["python"]
@@ -164,18 +164,39 @@ def _set_global_rng_state(state: dict[str, Any]) -> None:
 
 
 # ----------------------------------------------------------------------------------------- files
-def _fsync_write(path: Path, data: bytes) -> None:
+def fsync_write(path: Path, data: bytes) -> None:
     with open(path, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
 
 
-def _savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def savez_synced(path: Path, arrays: dict[str, np.ndarray]) -> None:
     with open(path, "wb") as f:
         np.savez(f, **arrays)
         f.flush()
         os.fsync(f.fileno())
+
+
+def write_checkpoint_dir(run_dir: Path, step: int, write) -> Path:
+    """Atomically create ``RUN/checkpoints/step-NNNNNNNNN``: ``write(tmp)`` fills a temporary
+    directory, which is then renamed; earlier checkpoints and leftovers of killed writes go."""
+    root = run_dir / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"step-{step:09d}"
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
+    try:
+        write(tmp)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for old in root.iterdir():
+        if old != final:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
 
 
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
@@ -212,12 +233,9 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
     """
     import torch
 
-    root = run_dir / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
     step = int(model.num_timesteps)
-    final = root / f"step-{step:09d}"
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
-    try:
+
+    def write(tmp: Path) -> None:
         blob = {"policy": model.policy.state_dict(), "torch_rng": torch.get_rng_state()}
         blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
         torch.save(blob, tmp / "model.pt")
@@ -230,7 +248,7 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
         arrays["last_obs"] = np.asarray(model._last_obs)
         if model._last_original_obs is not None:
             arrays["last_original_obs"] = np.asarray(model._last_original_obs)
-        _savez(tmp / "buffer.npz", arrays)
+        savez_synced(tmp / "buffer.npz", arrays)
         if core is not None:
             core.save(tmp / "necsa_memory.npz")
         state = {
@@ -241,24 +259,16 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
             "progress_remaining": float(model._current_progress_remaining),
             "buffer": {"pos": int(buf.pos), "full": bool(buf.full)},
             "ep_info_buffer": [{k: float(v) for k, v in info.items()} for info in (model.ep_info_buffer or [])],
-            "rng": _global_rng_state(),
+            "rng": global_rng_state(),
             "action_space_rng": _bitgen_state(model.action_space.np_random),
             "env": env_json,
             "eval_env": eval_json,
             "algo": {k: getattr(model, k) for k in ("_n_calls", "exploration_rate") if hasattr(model, k)},
             "run": extra,
         }
-        _fsync_write(tmp / "state.json", json.dumps(state).encode())
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    for old in root.iterdir():  # earlier checkpoints and leftovers of killed writes
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
-    return final
+        fsync_write(tmp / "state.json", json.dumps(state).encode())
+
+    return write_checkpoint_dir(run_dir, step, write)
 
 
 def load_checkpoint(path: Path, model, env, eval_env, core) -> dict[str, Any]:
@@ -300,7 +310,7 @@ def load_checkpoint(path: Path, model, env, eval_env, core) -> dict[str, Any]:
     env.reset()
     set_env_state(env, state["env"], env_arrays)
     set_env_state(eval_env, state["eval_env"], eval_arrays)
-    _set_global_rng_state(state["rng"])
+    set_global_rng_state(state["rng"])
     model.action_space.np_random.bit_generator.state = state["action_space_rng"]
     torch.set_rng_state(blob["torch_rng"])
     return state["run"]

@@ -18,14 +18,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from necsa.experiments.checkpoint import (
+    fsync_write,
+    global_rng_state,
+    savez_synced,
+    set_global_rng_state,
+    write_checkpoint_dir,
+)
 from necsa.experiments.train import (
     EPISODE_COLUMNS,
     EVAL_COLUMNS,
@@ -119,15 +123,9 @@ _BUFFER_INTS = ("_size", "_insertion_idx", "last_index", "_ep_len", "_ep_start_i
 
 
 def _save(run_dir: Path, step: int, algorithm, buffer, core, extra: dict) -> None:
-    import random
-
     import torch
 
-    root = run_dir / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"step-{step:09d}"
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
-    try:
+    def write(tmp: Path) -> None:
         torch.save(
             {
                 "algorithm": algorithm.state_dict(),
@@ -138,14 +136,11 @@ def _save(run_dir: Path, step: int, algorithm, buffer, core, extra: dict) -> Non
         )
         arrays = {f"meta/{k}": v for k, v in _flatten(buffer._meta).items()}
         arrays["weight"] = buffer.weight._value
-        for name in ("raw_rew",):
-            if hasattr(buffer, name):
-                arrays[name] = getattr(buffer, name)
-        np.savez(tmp / "buffer.npz", **arrays)
+        if hasattr(buffer, "raw_rew"):
+            arrays["raw_rew"] = buffer.raw_rew
+        savez_synced(tmp / "buffer.npz", arrays)
         if core is not None:
             core.save(tmp / "necsa_memory.npz")
-        name, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002
-        py = random.getstate()
         state = {
             "step": step,
             "algorithm_iter": int(algorithm._iter),
@@ -153,24 +148,15 @@ def _save(run_dir: Path, step: int, algorithm, buffer, core, extra: dict) -> Non
             "buffer_ep_return": np.asarray(buffer._ep_return).tolist(),
             "max_prio": float(buffer._max_prio),
             "n_adds": int(getattr(buffer, "n_adds", 0)),
-            "rng": {
-                "numpy": [name, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
-                "python": [py[0], list(py[1]), py[2]],
-            },
+            "rng": global_rng_state(),
             "run": extra,
         }
-        (tmp / "state.json").write_text(json.dumps(state))
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    for old in root.iterdir():
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
+        fsync_write(tmp / "state.json", json.dumps(state).encode())
+
+    write_checkpoint_dir(run_dir, step, write)
 
 
 def _load(path: Path, algorithm, buffer, core) -> tuple[int, dict]:
-    import random
 
     import torch
 
@@ -197,10 +183,7 @@ def _load(path: Path, algorithm, buffer, core) -> tuple[int, dict]:
         buffer._meta.done[last] = True
     if core is not None:
         core.load_memory(path / "necsa_memory.npz")
-    name, keys, pos, has_gauss, gauss = state["rng"]["numpy"]
-    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))  # noqa: NPY002
-    v, internal, g = state["rng"]["python"]
-    random.setstate((v, tuple(internal), g))
+    set_global_rng_state(state["rng"])
     torch.set_rng_state(blob["torch_rng"])
     return state["step"], state["run"]
 
