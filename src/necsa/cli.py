@@ -220,6 +220,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--measure", choices=["returns", "q"], help="score patterns by returns (NECSA) or critic Q")
     t.add_argument("--projection-dim", dest="projection_dim", type=int)
     t.add_argument("--bounds", type=float, help="grid observations in [-B, B] (overrides the preset)")
+    t.add_argument(
+        "--score-range",
+        dest="score_range",
+        metavar="LO,HI|seen",
+        help="initial return range of the scores (authors preset: 0,1000 MuJoCo, 0,1 Atari; paper: seen)",
+    )
     t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")
     t.add_argument("--eval-episodes", dest="eval_episodes", type=int, help="default 10")
     t.add_argument(

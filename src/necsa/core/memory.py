@@ -138,11 +138,12 @@ class EpisodicMemory:
     three times in an episode with return ``G`` gains ``3 G`` in ``E_p`` and 3 in ``eta_p``.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, score_range: tuple[float, float] | None = None) -> None:
+        """:param score_range: ``None`` (G_min/G_max are the returns seen) or ``(lo, hi)``: the range
+        starts at ``[lo, hi]`` and only widens (the authors' code, SPEC section 8)."""
         self._main = _Run(indexed=True)
         self._recent = _Run()
-        self.g_min = math.inf
-        self.g_max = -math.inf
+        self.g_min, self.g_max = (math.inf, -math.inf) if score_range is None else map(float, score_range)
         self.n_episodes = 0
         self._sum_avg = 0.0  # sum over patterns of A_p = E_p / eta_p
 

@@ -18,7 +18,8 @@ from necsa.core.memory import EpisodicMemory, MemoryState
 
 __all__ = ["Necsa", "NecsaConfig", "Revision", "FORMAT_VERSION"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: settings of SPEC 8-10 in the config; version 1 files load with their defaults
+_READABLE_VERSIONS = (1, 2)
 _FORMAT_NAME = "necsa-core"
 
 
@@ -44,6 +45,9 @@ class NecsaConfig:
     :param epsilon: revision multiplier (``>= 0``); ``r_hat = r + epsilon * (c_p - c_bar)``.
     :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection).
     :param seed: seed of the projection matrix.
+    :param score_range: ``None`` (the paper: ``G_min``/``G_max`` are the smallest and largest
+        returns seen) or ``(lo, hi)`` with ``lo < hi`` (the authors' code: the range starts at
+        ``[lo, hi]`` and only widens), SPEC section 8.
     """
 
     low: tuple[float, ...]
@@ -53,6 +57,7 @@ class NecsaConfig:
     epsilon: float = 1.0
     projection_dim: int | None = None
     seed: int = 0
+    score_range: tuple[float, float] | None = None
     dim: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -83,6 +88,16 @@ class NecsaConfig:
             int(self.projection_dim) != self.projection_dim or self.projection_dim < 1
         ):
             raise ValueError(f"projection_dim must be None or an integer >= 1, got {self.projection_dim!r}")
+        if self.score_range is not None:
+            try:
+                lo, hi = (float(v) for v in self.score_range)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"score_range must be None or a pair (lo, hi) of numbers, got {self.score_range!r}"
+                ) from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"score_range must be a pair (lo, hi) of finite numbers with lo < hi, got {lo}, {hi}")
+            object.__setattr__(self, "score_range", (lo, hi))
         object.__setattr__(self, "low", tuple(float(v) for v in low))
         object.__setattr__(self, "high", tuple(float(v) for v in high))
         object.__setattr__(self, "grid", int(self.grid))
@@ -96,6 +111,8 @@ class NecsaConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["low"], d["high"] = list(self.low), list(self.high)
+        if self.score_range is not None:
+            d["score_range"] = list(self.score_range)
         del d["dim"]
         return d
 
@@ -144,6 +161,7 @@ class Necsa:
     :param epsilon: revision multiplier (``>= 0``), with no hidden factor (SPEC section 6).
     :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection).
     :param seed: seed of the projection matrix.
+    :param score_range: ``None`` (returns seen) or ``(lo, hi)``, the initial return range (SPEC 8).
     """
 
     def __init__(
@@ -155,6 +173,7 @@ class Necsa:
         epsilon: float = 1.0,
         projection_dim: int | None = None,
         seed: int = 0,
+        score_range: tuple[float, float] | None = None,
         *,
         _projection: np.ndarray | None = None,
     ) -> None:
@@ -166,12 +185,13 @@ class Necsa:
             epsilon=epsilon,
             projection_dim=projection_dim,
             seed=seed,
+            score_range=score_range,
         )
         c = self.config
         self.abstraction = GridAbstraction(
             np.asarray(c.low), np.asarray(c.high), c.grid, c.projection_dim, c.seed, projection=_projection
         )
-        self.memory = EpisodicMemory()
+        self.memory = EpisodicMemory(c.score_range)
 
     # ------------------------------------------------------------------ settings
     @property
@@ -372,9 +392,10 @@ def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
         raise ValueError(f"{path}: corrupt metadata: {e}") from None
     if meta.get("format") != _FORMAT_NAME:
         raise ValueError(f"{path}: not a NECSA core file (format {meta.get('format')!r})")
-    if meta.get("version") != FORMAT_VERSION:
+    if meta.get("version") not in _READABLE_VERSIONS:
         raise ValueError(
-            f"{path}: file format version {meta.get('version')!r}, this necsa reads version {FORMAT_VERSION}; "
+            f"{path}: file format version {meta.get('version')!r}, this necsa reads versions "
+            f"{', '.join(map(str, _READABLE_VERSIONS))}; "
             "load it with the necsa release that wrote it"
         )
     for k in ("keys", "sums", "counts"):

@@ -22,47 +22,81 @@ class TaskPreset:
     epsilon: tuple[float, float, float]  # effective epsilon for order m = 1, 2, 3
     source: str
     order: int = 3  # the default order m
+    # initial return range of the scores (SPEC 8): the authors' code starts at [0, 1000] for MuJoCo and
+    # [0, 1] for Atari and only widens it; None (the paper's text) normalises by the returns seen
+    score_range: tuple[float, float] | None = None
 
     def epsilon_for(self, order: int) -> float:
         return self.epsilon[min(order, 3) - 1]
 
 
+_MUJOCO_RANGE = (0.0, 1000.0)  # the authors' MuJoCo code: return range starts at [0, 1000]
+_ATARI_RANGE = (0.0, 1.0)  # the authors' Atari code: [0, 1] (clipped rewards per life)
+
 # task -> {"authors": preset, "paper": preset}
 PRESETS: dict[str, dict[str, TaskPreset]] = {
     "Hopper-v5": {
-        "authors": TaskPreset(5, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, Hopper-v3 (SPEC 8)"),
+        "authors": TaskPreset(
+            5, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, Hopper-v3 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(10, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=10, eps 0.2 (SPEC 8)"),
     },
     "Walker2d-v5": {
-        "authors": TaskPreset(5, 10.0, None, (2.0, 2.0, 2.0), "authors' scripts, Walker2d-v3 (SPEC 8)"),
+        "authors": TaskPreset(
+            5, 10.0, None, (2.0, 2.0, 2.0), "authors' scripts, Walker2d-v3 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
     "HalfCheetah-v5": {
-        "authors": TaskPreset(6, 6.0, None, (2.0, 2.0, 4.0), "authors' scripts, HalfCheetah-v3 (SPEC 8)"),
+        "authors": TaskPreset(
+            6, 6.0, None, (2.0, 2.0, 4.0), "authors' scripts, HalfCheetah-v3 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(5, 6.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
     "Ant-v5": {
-        "authors": TaskPreset(6, 6.0, 24, (0.5, 1.0, 1.0), "authors' scripts, Ant-v3, projection 24 (SPEC 8)"),
+        "authors": TaskPreset(
+            6, 6.0, 24, (0.5, 1.0, 1.0), "authors' scripts, Ant-v3, projection 24 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(5, 6.0, 24, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
     "Humanoid-v5": {
-        "authors": TaskPreset(6, 6.0, 24, (2.0, 2.0, 3.0), "authors' scripts, Humanoid-v3, projection 24 (SPEC 8)"),
+        "authors": TaskPreset(
+            6,
+            6.0,
+            24,
+            (2.0, 2.0, 3.0),
+            "authors' scripts, Humanoid-v3, projection 24 (SPEC 8)",
+            score_range=_MUJOCO_RANGE,
+        ),
         "paper": TaskPreset(5, 6.0, 24, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
     "Swimmer-v5": {
-        "authors": TaskPreset(10, 6.0, None, (1.0, 1.0, 1.0), "authors' scripts, Swimmer-v3 (SPEC 8)"),
+        "authors": TaskPreset(
+            10, 6.0, None, (1.0, 1.0, 1.0), "authors' scripts, Swimmer-v3 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(10, 6.0, None, (0.15, 0.15, 0.15), "paper text: N=10, eps 0.15 (SPEC 8)"),
     },
     "Reacher-v5": {
-        "authors": TaskPreset(10, 6.0, None, (1.0, 1.0, 1.0), "authors' scripts, Reacher-v2 (SPEC 8)"),
+        "authors": TaskPreset(
+            10, 6.0, None, (1.0, 1.0, 1.0), "authors' scripts, Reacher-v2 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(5, 6.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
     "InvertedPendulum-v5": {
-        "authors": TaskPreset(10, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, InvertedPendulum-v2 (SPEC 8)"),
+        "authors": TaskPreset(
+            10, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, InvertedPendulum-v2 (SPEC 8)", score_range=_MUJOCO_RANGE
+        ),
         "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
     "InvertedDoublePendulum-v5": {
-        "authors": TaskPreset(10, 10.0, None, (1.0, 1.0, 1.0), "authors' scripts, InvertedDoublePendulum-v2 (SPEC 8)"),
+        "authors": TaskPreset(
+            10,
+            10.0,
+            None,
+            (1.0, 1.0, 1.0),
+            "authors' scripts, InvertedDoublePendulum-v2 (SPEC 8)",
+            score_range=_MUJOCO_RANGE,
+        ),
         "paper": TaskPreset(5, 10.0, None, (0.2, 0.2, 0.2), "paper text: N=5, eps 0.2 (SPEC 8)"),
     },
 }
@@ -79,6 +113,7 @@ for _game in ("Alien", "Breakout", "Enduro", "MsPacman", "Qbert", "SpaceInvaders
             (0.1, 0.5, 1.0),
             _ATARI_AUTHORS + (", Alien m = 1" if _game == "Alien" else ""),
             order=1 if _game == "Alien" else 3,
+            score_range=_ATARI_RANGE,
         ),
         "paper": TaskPreset(5, 1.0, 24, (0.1, 0.1, 0.1), _ATARI_PAPER, order=1 if _game == "Alien" else 3),
     }

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from necsa.experiments.atari import is_atari
+from necsa.experiments.train import NECSA_ONLY
 
 __all__ = ["Run", "load_runs", "method_labels", "summarize", "write_report", "TD3_REFERENCE"]
 
@@ -54,7 +55,7 @@ TD3_REFERENCE = {
 }
 # settings that do not make two runs different methods
 _NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "checkpoint_every", "eval_episodes"}
-_NECSA_ONLY = {"preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure"}
+_NECSA_ONLY = set(NECSA_ONLY)
 ABLATION_KEYS = ("order", "mode", "grid", "epsilon", "revision", "algo", "measure", "projection_dim")
 
 

@@ -28,12 +28,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from necsa.experiments.train import RESUME_OVERRIDES, TrainConfig, is_finished, load_config, resume, train
+from necsa.experiments.train import (
+    NECSA_ONLY,
+    RESUME_OVERRIDES,
+    TrainConfig,
+    is_finished,
+    load_config,
+    resume,
+    train,
+)
 
 __all__ = ["expand", "parse_seeds", "parse_setting", "run_sweep", "run_one", "SweepResult", "NECSA_ONLY"]
 
 # settings that only matter to the NECSA core: baseline runs do not vary them
-NECSA_ONLY = ("preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure")
 # settings that never go into a run's name or its identity
 _BOOKKEEPING = ("out", "quiet", "threads")
 
@@ -71,7 +78,29 @@ def parse_setting(item: str) -> tuple[str, list[Any]]:
     if name not in types or name in _BOOKKEEPING or name == "env":
         known = ", ".join(sorted(set(types) - set(_BOOKKEEPING)))
         raise ValueError(f"--set {item!r}: unknown setting {name!r}; known: {known}")
-    return name, [_typed(name, types[name], v.strip()) for v in values.split(",")]
+    return name, [_typed(name, types[name], v.strip()) for v in _split_values(name, values)]
+
+
+def _split_values(name: str, text: str) -> list[str]:
+    """The comma-separated values of ``--set``; a ``score_range`` pair ``LO,HI`` (or ``LO:HI``) is one value."""
+    parts = text.split(",")
+    if name != "score_range":
+        return parts
+    out: list[str] = []
+    pending: str | None = None
+    for p in (p.strip() for p in parts):
+        if p.lower() in ("seen", "none") or ":" in p:
+            if pending is not None:
+                raise ValueError(f"--set score_range={text}: {pending!r} has no upper bound (write LO,HI or seen)")
+            out.append(p)
+        elif pending is None:
+            pending = p
+        else:
+            out.append(f"{pending},{p}")
+            pending = None
+    if pending is not None:
+        raise ValueError(f"--set score_range={text}: {pending!r} has no upper bound (write LO,HI or seen)")
+    return out
 
 
 def _typed(name: str, type_: str, text: str) -> Any:

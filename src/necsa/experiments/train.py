@@ -28,7 +28,13 @@ from necsa import Necsa, __version__
 from necsa.experiments.atari import is_atari, make_atari_env
 from necsa.experiments.presets import get_preset
 
-__all__ = ["TrainConfig", "train", "resume", "build_core", "load_config"]
+__all__ = ["NECSA_ONLY", "TrainConfig", "train", "resume", "build_core", "load_config", "parse_score_range"]
+
+# TrainConfig settings that only a NECSA run has: a sweep does not cross them for the baselines, and a
+# report does not tell baseline runs apart by them
+NECSA_ONLY = (
+    "preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure", "score_range",
+)  # fmt: skip
 
 # settings that may change when a run is resumed (they do not change what is computed)
 RESUME_OVERRIDES = ("quiet", "threads")
@@ -88,6 +94,7 @@ class TrainConfig:
     measure: str = "returns"
     projection_dim: int | None = None
     bounds: float | None = None
+    score_range: str | None = None  # "seen" or "LO,HI"; None: the preset's (SPEC 8)
     eval_every: int = 5000
     eval_episodes: int = 10
     learning_starts: int | None = None
@@ -114,7 +121,11 @@ class TrainConfig:
             values["exploration_steps"] = min(1_000_000, max(1, self.steps // 10))
         preset = get_preset(self.env, self.preset)
         values["order"] = preset.order if preset else 3
-        out = dataclasses.replace(self, **{k: v for k, v in values.items() if getattr(self, k) is None})
+        if self.score_range is not None:  # one spelling per range, so that runs group and name alike
+            sr = parse_score_range(self.score_range)
+            values["score_range"] = "seen" if sr is None else f"{sr[0]:g},{sr[1]:g}"
+        keep = {k: v for k, v in values.items() if getattr(self, k) is None or k == "score_range"}
+        out = dataclasses.replace(self, **keep)
         out.validate()
         return out
 
@@ -165,6 +176,8 @@ class TrainConfig:
             raise ValueError(f"--epsilon must be a finite number >= 0, got {self.epsilon}")
         if self.bounds is not None and not (math.isfinite(self.bounds) and self.bounds > 0):
             raise ValueError(f"--bounds must be a positive number (observations in [-B, B]), got {self.bounds}")
+        if self.score_range is not None:
+            parse_score_range(self.score_range)
         get_preset(self.env, self.preset)  # unknown preset names fail here
 
     @property
@@ -173,6 +186,23 @@ class TrainConfig:
             return Path(self.out)
         tag = f"necsa-{self.algo}" if self.necsa else self.algo
         return Path("runs") / f"{self.env.replace('/', '_')}-{tag}-{self.seed}"
+
+
+def parse_score_range(text: str) -> tuple[float, float] | None:
+    """``"seen"`` -> None (the returns seen, SPEC 8); ``"0,1000"`` or ``"0:1000"`` -> (0.0, 1000.0)."""
+    if str(text).strip().lower() == "seen":
+        return None
+    parts = str(text).replace(":", ",").split(",")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        lo = hi = math.nan
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(
+            f"--score-range {text!r}: give LO,HI with LO < HI (the initial return range, e.g. 0,1000) "
+            "or 'seen' (the returns seen)"
+        )
+    return lo, hi
 
 
 def make_env(env_id: str, training: bool = True):
@@ -194,9 +224,14 @@ def build_core(config: TrainConfig, env) -> Necsa:
     grid = config.grid if config.grid is not None else (preset.grid if preset else 5)
     epsilon = config.epsilon if config.epsilon is not None else (preset.epsilon_for(config.order) if preset else 1.0)
     proj = config.projection_dim if config.projection_dim is not None else (preset.projection_dim if preset else None)
+    if config.score_range is not None:
+        score_range = parse_score_range(config.score_range)
+    else:
+        score_range = preset.score_range if preset else None
+    settings = dict(grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed,
+                    score_range=score_range)  # fmt: skip
     if config.mode == "hidden":  # HiddenFeatures: 64 values in [0, 1]
-        low, high = np.zeros(HIDDEN_FEATURES), np.ones(HIDDEN_FEATURES)
-        return Necsa(low, high, grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed)
+        return Necsa(np.zeros(HIDDEN_FEATURES), np.ones(HIDDEN_FEATURES), **settings)
     obs_space, act_space = env.observation_space, env.action_space
     obs_dim = int(np.prod(obs_space.shape))
     if config.bounds is not None:
@@ -220,7 +255,7 @@ def build_core(config: TrainConfig, env) -> Necsa:
         high = np.r_[obs_high, act_space.high.astype(np.float64).reshape(-1)]
     else:
         low, high = obs_low, obs_high
-    return Necsa(low, high, grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed)
+    return Necsa(low, high, **settings)
 
 
 class _CsvLog:
@@ -267,6 +302,8 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     values = {k: v for k, v in record.items() if k in fields}
     values["hidden_sizes"] = tuple(values.get("hidden_sizes", (256, 256)))
+    if record.get("necsa", True) and "score_range" not in record:
+        values["score_range"] = "seen"  # runs recorded before the setting existed normalised by the returns seen
     return TrainConfig(**values).resolved()
 
 
