@@ -181,13 +181,77 @@ def memory_at_one_million(order=3, seed=0):
     }
 
 
+# SPEC 8 and 10 settings, each on its own, against the default (sections 1-7)
+VARIANTS = {
+    "default": {},
+    "score_range=0,1000": {"score_range": (0.0, 1000.0)},
+    "baseline=behaviour": {"baseline": "behaviour"},
+    "baseline=episode": {"baseline": "episode"},
+    "form=potential": {"form": "potential"},
+    "backoff": {"backoff": True},
+    "prior=1": {"prior": 1.0},
+}
+
+
+def measure_variants(steps: int, seed: int = 0) -> list[dict]:
+    """us per env step and bytes per pattern of each setting on the Hopper-like traces.
+
+    Every core processes the same episodes, in turn within each episode (the order rotated from
+    one episode to the next), so the ratios to the default compare like with like.
+    """
+    obs_dim, act_dim, obs_bound, act_high, length = 11, 3, 10.0, 1.0, 1000
+    low = np.concatenate([-obs_bound * np.ones(obs_dim), -act_high * np.ones(act_dim)])
+    cores = {n: Necsa(low, -low, grid=5, order=3, epsilon=1.0, seed=seed, **kw) for n, kw in VARIANTS.items()}
+    seconds = dict.fromkeys(cores, 0.0)
+    names = list(cores)
+    n_eps = steps // length
+    gen = traces(n_eps, length, obs_dim, act_dim, obs_bound / 4, act_high, seed)
+    for i, (x, r) in enumerate(tqdm(gen, total=n_eps, desc="variants", unit="ep", leave=False)):
+        for name in names[i % len(names) :] + names[: i % len(names)]:
+            t0 = time.perf_counter()
+            cores[name].process_episode(x, r)
+            seconds[name] += time.perf_counter() - t0
+    base_t, base_b = seconds["default"], cores["default"].memory.nbytes / len(cores["default"].memory)
+    out = []
+    for name, core in cores.items():
+        per = core.memory.nbytes / len(core.memory)  # all tables' bytes per order-m pattern
+        out.append({
+            "setting": name,
+            "us_per_step": seconds[name] / (n_eps * length) * 1e6,
+            "time_ratio": seconds[name] / base_t,
+            "patterns": len(core.memory),
+            "patterns_all_orders": sum(core.memory.table_sizes()),
+            "bytes_per_pattern": per,
+            "memory_ratio": per / base_b,
+        })  # fmt: skip
+    return out
+
+
+def print_variants(rows: list[dict]) -> None:
+    for v in rows:
+        print(
+            f"{v['setting']:20s} {v['us_per_step']:.3f} us/step ({v['time_ratio']:.2f}x), "
+            f"{v['bytes_per_pattern']:.1f} B per order-3 pattern ({v['memory_ratio']:.2f}x), "
+            f"{v['patterns']} patterns ({v['patterns_all_orders']} in all orders)"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=1_000_000, help="env steps for the core (default 1M)")
     ap.add_argument("--plain-steps", type=int, default=200_000, help="steps also run by the plain scheme")
     ap.add_argument("--humanoid-plain-steps", type=int, default=50_000)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/core.json"))
+    ap.add_argument("--variants-steps", type=int, default=300_000, help="steps per setting of SPEC 8/10")
+    ap.add_argument("--variants-only", action="store_true", help="measure only the settings (into --out)")
     args = ap.parse_args()
+    if args.variants_only:
+        rows = measure_variants(args.variants_steps)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "variants": rows}, indent=2))
+        print_variants(rows)
+        print(f"wrote {args.out}")
+        return
     results = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
@@ -197,6 +261,7 @@ def main() -> None:
             measure_suite("humanoid", 348, 17, 6.0, 0.4, 6, 3, 24, args.steps, args.humanoid_plain_steps, 0),
         ],
         "one_million_patterns": memory_at_one_million(),
+        "variants": measure_variants(args.variants_steps),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
@@ -214,6 +279,7 @@ def main() -> None:
         f"authors' dict of dicts {m['plain_bytes_per_pattern']:.0f} B/pattern; "
         f"lookup of 256 keys {m['lookup_256_us']:.1f} us"
     )
+    print_variants(results["variants"])
     print(f"wrote {args.out}")
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from necsa import __version__
 from necsa.core import Necsa
+from necsa.core.necsa import BASELINES, FORMS
 
 
 def _demo_episode(rng: np.random.Generator, length: int, skill: float) -> tuple[np.ndarray, np.ndarray]:
@@ -67,6 +68,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         core.save(args.save)
         print(f"saved the core to {args.save}")
     return 0
+
+
+def _int_or_auto(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither an integer nor auto") from None
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -218,7 +228,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mode", choices=["state_action", "state", "hidden"], help="default state_action; Atari: hidden")
     t.add_argument("--revision", choices=["episode", "sample"])
     t.add_argument("--measure", choices=["returns", "q"], help="score patterns by returns (NECSA) or critic Q")
-    t.add_argument("--projection-dim", dest="projection_dim", type=int)
+    t.add_argument(
+        "--projection-dim",
+        dest="projection_dim",
+        type=_int_or_auto,
+        metavar="D|auto",
+        help="project x to D dimensions first; auto: choose on the random warm-up (SPEC 12)",
+    )
+    t.add_argument("--target-hit-rate", dest="target_hit_rate", type=float, help="auto: the hit rate aimed for (0.2)")
+    t.add_argument(
+        "--calibration-steps",
+        dest="calibration_steps",
+        type=int,
+        help="auto: steps to calibrate on (default: the random start steps)",
+    )
     t.add_argument("--bounds", type=float, help="grid observations in [-B, B] (overrides the preset)")
     t.add_argument(
         "--score-range",
@@ -226,6 +249,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LO,HI|seen",
         help="initial return range of the scores (authors preset: 0,1000 MuJoCo, 0,1 Atari; paper: seen)",
     )
+    t.add_argument("--baseline", choices=BASELINES, help="what a window's score is compared with (SPEC 10; all)")
+    t.add_argument("--baseline-rate", dest="baseline_rate", type=float, help="behaviour baseline's EMA rate (0.05)")
+    t.add_argument("--form", choices=FORMS, help="additive (the paper) or potential-based shaping (SPEC 10)")
+    t.add_argument(
+        "--backoff", action="store_const", const=True, help="revise by the longest order 1..m in memory (SPEC 10)"
+    )
+    t.add_argument("--prior", type=float, help="n0 pseudo-occurrences at the mean return (SPEC 10; 0)")
     t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")
     t.add_argument("--eval-episodes", dest="eval_episodes", type=int, help="default 10")
     t.add_argument(

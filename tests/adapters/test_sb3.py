@@ -15,10 +15,23 @@ obs_space = spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
 act_space = spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0], np.float32))
 
 
-def make_core():
+def make_core(**variants):
     low = np.r_[-np.ones(OBS), act_space.low]
     high = np.r_[np.ones(OBS), act_space.high]
-    return Necsa(low, high, grid=2, order=2, epsilon=1.0)
+    return Necsa(low, high, grid=2, order=2, epsilon=1.0, **variants)
+
+
+# each SPEC 8 / SPEC 10 setting on its own, and all of them together
+VARIANTS = [
+    {},
+    {"score_range": (0.0, 10.0)},
+    {"baseline": "behaviour", "baseline_rate": 0.2},
+    {"baseline": "episode"},
+    {"form": "potential", "gamma": 0.99},
+    {"backoff": True},
+    {"prior": 1.0},
+    {"score_range": (-5.0, 5.0), "baseline": "behaviour", "form": "potential", "backoff": True, "prior": 2.0},
+]
 
 
 def feed(buf, steps, n_envs, seed=0, p_done=0.08):
@@ -45,15 +58,17 @@ def feed(buf, steps, n_envs, seed=0, p_done=0.08):
     return done_eps
 
 
+@pytest.mark.parametrize("variants", VARIANTS)
 @pytest.mark.parametrize("n_envs", [1, 3])
-def test_episode_mode_writes_revised_rewards_with_wraparound(n_envs):
-    buf = NecsaReplayBuffer(60, obs_space, act_space, "cpu", n_envs=n_envs, necsa=make_core(), revision="episode")
+def test_episode_mode_writes_revised_rewards_with_wraparound(n_envs, variants):
+    core = make_core(**variants)
+    buf = NecsaReplayBuffer(60, obs_space, act_space, "cpu", n_envs=n_envs, necsa=core, revision="episode")
     size = buf.buffer_size  # SB3 splits the capacity between the envs
     episodes = feed(buf, 400, n_envs)
     assert buf.full  # the buffer wrapped around several times
     # what each slot must hold: the revised reward if the last transition written there belongs to a
     # finished episode, its raw reward otherwise (a still open episode)
-    ref = make_core()
+    ref = make_core(**variants)
     expected = buf.raw_rewards.astype(np.float64).copy()
     write_order = {}  # (slot, env) -> (global step index, value)
     step_of = {}
@@ -89,11 +104,12 @@ def test_episode_mode_exact_slots_of_the_last_episode():
     np.testing.assert_array_equal(buf.raw_rewards[pos[-50:], 0], r[-50:].astype(np.float32))
 
 
-def test_sample_mode_sampled_rewards_match_core_lookup():
-    buf = NecsaReplayBuffer(160, obs_space, act_space, "cpu", n_envs=2, necsa=make_core(), revision="sample")
+@pytest.mark.parametrize("variants", [{}, {"baseline": "behaviour", "prior": 1.0, "score_range": (0.0, 5.0)}])
+def test_sample_mode_sampled_rewards_match_core_lookup(variants):
+    buf = NecsaReplayBuffer(160, obs_space, act_space, "cpu", n_envs=2, necsa=make_core(**variants), revision="sample")
     episodes = feed(buf, 500, 2, seed=1)
     assert (buf.rewards == buf.raw_rewards).all()  # the buffer keeps raw rewards
-    core = make_core()
+    core = make_core(**variants)
     keys = {}
     for env, x, r, pos in episodes:
         k = core.keys(x)
@@ -125,3 +141,40 @@ def test_width_mismatch_is_a_clear_error():
         NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(), mode="state")
     with pytest.raises(ValueError, match="revision must be"):
         NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(), revision="later")
+
+
+@pytest.mark.parametrize(
+    ("variants", "name"),
+    [({"baseline": "episode"}, "baseline='episode'"), ({"form": "potential"}, "form='potential'"),
+     ({"backoff": True}, "backoff=True")],
+)  # fmt: skip
+def test_sample_mode_refuses_whole_episode_settings(variants, name):
+    with pytest.raises(ValueError, match=name):
+        NecsaReplayBuffer(10, obs_space, act_space, "cpu", necsa=make_core(**variants), revision="sample")
+
+
+def test_sample_mode_rekeys_the_calibration_episodes():
+    """With an auto abstraction, the keys stored while it calibrated are replaced by the chosen grid's."""
+
+    def auto():
+        low = np.r_[-np.ones(OBS), act_space.low]
+        high = np.r_[np.ones(OBS), act_space.high]
+        return Necsa(low, high, grid=3, order=2, projection_dim="auto", calibration_steps=60, seed=2)
+
+    buf = NecsaReplayBuffer(400, obs_space, act_space, "cpu", n_envs=2, necsa=auto(), revision="sample")
+    episodes = feed(buf, 150, 2, seed=5)
+    assert not buf.necsa.calibrating
+    ref = auto()
+    want = {}
+    for _env, x, r, _pos in episodes:  # the same core, fed the same episodes: its final keys per slot
+        ref.process(x, r.astype(np.float32).astype(np.float64))
+    for env, x, _, pos in episodes:
+        for t, k in enumerate(ref.keys(x)):
+            want[(pos[t], env)] = k
+    assert ref.calibration == buf.necsa.calibration
+    checked = 0
+    for (p, env), k in want.items():
+        assert buf.has_key[p, env]
+        assert buf.pattern_keys[p, env] == k
+        checked += 1
+    assert checked > 100

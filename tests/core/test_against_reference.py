@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 
 import necsa.core.memory as memory_module
 from necsa import Necsa
-from tests.reference import ReferenceNecsa
+from necsa.core import pattern_keys
+from tests.reference import ReferenceAutoNecsa, ReferenceNecsa
 
 
 @pytest.fixture(autouse=True)
@@ -25,23 +26,36 @@ def check_memory_matches(core: Necsa, ref: ReferenceNecsa, episodes) -> None:
     assert core.memory.mean_score == pytest.approx(ref.mean_score(), abs=1e-9)
     if ref.memory:
         assert core.memory.g_min == ref.g_min and core.memory.g_max == ref.g_max
-    # every stored pattern's average agrees
+    assert core.memory.g_mean == pytest.approx(sum(ref.returns) / max(len(ref.returns), 1), rel=1e-12, abs=1e-12)
+    if ref.b is None:
+        assert core.memory.baseline is None
+    else:
+        assert core.memory.baseline == pytest.approx(ref.b, rel=1e-9, abs=1e-12)
+    # every stored pattern's average agrees, in every table (every order with back-off)
+    assert core.memory.table_sizes() == [len(ref.tables[k]) for k in ref.orders]
+    assert core.memory.mean_scores() == pytest.approx([ref.mean_score(k) for k in ref.orders], abs=1e-9)
     for x, _ in episodes:
-        keys = core.keys(x)
-        avg, found = core.memory.lookup(keys)
-        assert found.all()
-        for k, p in enumerate(ref.windows(x)):
-            s, n = ref.memory[p]
-            assert avg[k] == pytest.approx(s / n, rel=1e-12, abs=1e-9)
+        cells = core.cell_keys(x)
+        ref_cells = [ref.cell(row) for row in x.tolist()]
+        for i, k in enumerate(ref.orders):
+            avg, found = core.memory.lookup(pattern_keys(cells, k), table=i)
+            assert found.all()
+            for t in range(len(ref_cells) - k + 1):
+                want = ref.average(tuple(ref_cells[t : t + k]), k)
+                assert avg[t] == pytest.approx(want, rel=1e-12, abs=1e-9)
 
 
-def run_both(episodes, low, high, grid, order, epsilon, projection_dim=None, seed=0):
-    core = Necsa(low, high, grid=grid, order=order, epsilon=epsilon, projection_dim=projection_dim, seed=seed)
-    ref = ReferenceNecsa(low, high, grid, order, epsilon, projection=core.abstraction.projection)
+def run_both(episodes, low, high, grid, order, epsilon, projection_dim=None, seed=0, **variants):
+    core = Necsa(
+        low, high, grid=grid, order=order, epsilon=epsilon, projection_dim=projection_dim, seed=seed, **variants
+    )
+    ref = ReferenceNecsa(low, high, grid, order, epsilon, projection=core.abstraction.projection, **variants)
     for x, r in episodes:
-        got = core.process_episode(x, r)
+        rev = core.process(x, r)
         want = ref.process_episode(x.tolist(), r.tolist())
-        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(rev.revised, want, rtol=1e-9, atol=1e-9)
+        found = ref.found if core.config.backoff else ref.found[: max(len(ref.found) - order + 1, 0)]
+        assert rev.found.tolist() == found
     check_memory_matches(core, ref, episodes)
     return core, ref
 
@@ -80,6 +94,46 @@ def episode_sets(draw):
 def test_core_matches_reference(case):
     episodes, low, high, grid, order, epsilon = case
     run_both(episodes, low, high, grid, order, epsilon)
+
+
+@st.composite
+def variants(draw):
+    """Every setting of SPEC 8 (score range) and SPEC 10, drawn together."""
+    return dict(
+        score_range=draw(st.sampled_from([None, (-5.0, 5.0), (0.0, 1000.0)])),
+        baseline=draw(st.sampled_from(["all", "behaviour", "episode"])),
+        baseline_rate=draw(st.sampled_from([0.05, 0.5, 1.0])),
+        form=draw(st.sampled_from(["additive", "potential"])),
+        gamma=draw(st.sampled_from([0.0, 0.9, 0.99, 1.0])),
+        backoff=draw(st.booleans()),
+        prior=draw(st.sampled_from([0.0, 0.5, 1.0, 4.0])),
+    )
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(episode_sets(), variants())
+def test_variants_match_reference(case, settings_):
+    episodes, low, high, grid, order, epsilon = case
+    run_both(episodes, low, high, grid, order, epsilon, **settings_)
+
+
+@pytest.mark.parametrize("baseline", ["all", "behaviour", "episode"])
+@pytest.mark.parametrize("form", ["additive", "potential"])
+@pytest.mark.parametrize("backoff", [False, True])
+@pytest.mark.parametrize("prior", [0.0, 2.0])
+def test_every_combination_on_long_episodes(baseline, form, backoff, prior):
+    """Each combination of the SPEC 10 settings on longer episodes with many repeated patterns."""
+    rng = np.random.default_rng(11)
+    low, high = -np.ones(3), np.ones(3)
+    episodes = []
+    for _ in range(25):
+        t = int(rng.integers(1, 60))
+        episodes.append((rng.normal(0, 0.6, size=(t, 3)), rng.normal(1.0, 2.0, size=t)))
+    core, _ = run_both(
+        episodes, low, high, grid=3, order=3, epsilon=1.5, baseline=baseline, form=form, backoff=backoff, prior=prior,
+        score_range=(0.0, 50.0),
+    )  # fmt: skip
+    assert len(core.memory) > 20
 
 
 def test_random_long_episodes_with_many_patterns():
@@ -164,3 +218,58 @@ def test_pattern_order_matters():
     a = core.keys(np.array([[0.0], [1.0]]))
     b = core.keys(np.array([[1.0], [0.0]]))
     assert a[0] != b[0]
+
+
+# ------------------------------------------------------------------ SPEC 12: the auto abstraction
+@st.composite
+def calibration_cases(draw):
+    dim = draw(st.sampled_from([2, 3, 5, 9, 26]))
+    grid = draw(st.integers(2, 6))
+    order = draw(st.integers(1, 3))
+    k = draw(st.integers(1, 120))
+    target = draw(st.sampled_from([0.05, 0.2, 0.5, 1.0]))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    kind = draw(st.sampled_from(["walk", "coarse"]))
+    episodes = []
+    for _ in range(draw(st.integers(1, 10))):
+        t = draw(st.integers(1, 30))
+        if kind == "walk":  # smooth trajectories: low projections recur
+            x = np.cumsum(rng.normal(0, 0.3, (t, dim)), axis=0)
+        else:  # few distinct values: ties between candidates
+            x = rng.integers(-1, 2, (t, dim)).astype(float)
+        episodes.append((x, rng.normal(size=t)))
+    variants_ = draw(st.sampled_from([{}, {"backoff": True, "baseline": "behaviour"}, {"prior": 1.0}]))
+    return episodes, dim, grid, order, k, target, variants_
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(calibration_cases())
+def test_auto_abstraction_matches_reference(case):
+    """Calibration ending mid-episode (K inside an episode), with one episode only, or never; ties."""
+    episodes, dim, grid, order, k, target, variants_ = case
+    low, high = -2 * np.ones(dim), 2 * np.ones(dim)
+    core = Necsa(low, high, grid=grid, order=order, epsilon=1.0, projection_dim="auto", seed=5,
+                 target_hit_rate=target, calibration_steps=k, **variants_)  # fmt: skip
+    ref = ReferenceAutoNecsa(low, high, grid, order, 1.0, 5, target, k, **variants_)
+    for x, r in episodes:
+        was_calibrating = core.calibrating
+        got = core.process(x, r)
+        want = ref.process_episode(x.tolist(), r.tolist())
+        np.testing.assert_allclose(got.revised, want, rtol=1e-9, atol=1e-9)
+        # only the episode that ends the calibration carries every calibration episode's new keys
+        assert (got.calibrated is not None) == (was_calibrating and not core.calibrating)
+        if got.calibrated is not None:
+            assert len(got.calibrated) == len(ref.kept)
+            np.testing.assert_array_equal(got.calibrated[-1], got.keys)
+    if ref.choice is None:
+        assert core.calibrating and core.calibration is None and len(core.memory) == 0
+        return
+    d, bounds, rates = ref.choice
+    cal = core.calibration
+    assert [c.dim for c in cal.candidates] == [r[0] for r in rates]
+    np.testing.assert_allclose([c.hit_rate for c in cal.candidates], [r[1] for r in rates], atol=1e-12)
+    assert cal.choice.dim == d
+    np.testing.assert_allclose(cal.choice.low, bounds[0], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(cal.choice.high, bounds[1], rtol=1e-9, atol=1e-9)
+    assert len(core.memory) == len(ref.inner.memory)
+    assert core.memory.n_episodes == len(ref.inner.returns)

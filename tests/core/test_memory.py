@@ -73,4 +73,6 @@ def test_nbytes_per_pattern():
     m._merge()
     # 24 bytes of data; the directory adds 2 to 4 bytes (int32, 1 to 2 keys per bucket)
     assert 26 <= m.nbytes / len(m) <= 28.1
-    assert np.shares_memory(m._main.keys, m._main._padded)  # the padded lookup copy is the key array
+    assert np.shares_memory(
+        m._tables[-1].main.keys, m._tables[-1].main._padded
+    )  # the padded lookup copy is the key array

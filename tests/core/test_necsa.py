@@ -287,3 +287,173 @@ def test_q_measure_scores_patterns_by_their_window_values():
     assert got == pytest.approx({k: sums[k] / counts[k] for k in sums})
     with pytest.raises(ValueError, match="values must have shape"):
         core.process(np.zeros((3, 2)), np.zeros(3), values=np.zeros(2))
+
+
+# ------------------------------------------------------------------ SPEC 8 and 10 settings
+VARIANTS = [
+    {"score_range": (0.0, 1000.0)},
+    {"baseline": "behaviour", "baseline_rate": 0.3},
+    {"baseline": "episode"},
+    {"form": "potential", "gamma": 0.9},
+    {"backoff": True},
+    {"prior": 2.0},
+    {"backoff": True, "prior": 1.0, "baseline": "behaviour", "form": "potential", "score_range": (-1.0, 1.0)},
+]
+
+
+@pytest.mark.parametrize("kw", VARIANTS)
+def test_variant_save_load_continues_bit_for_bit(tmp_path, kw):
+    core = filled_core(**kw)
+    loaded = Necsa.load(core.save(tmp_path / "core.npz"))
+    assert loaded.config == core.config
+    a, b = core.memory.state(), loaded.memory.state()
+    assert len(a.tables) == len(b.tables) == (core.order if core.config.backoff else 1)
+    for ta, tb in zip(a.tables, b.tables, strict=True):
+        for name in ("keys", "sums", "counts"):
+            np.testing.assert_array_equal(getattr(ta, name), getattr(tb, name))
+        assert (ta.main_size, ta.sum_of_averages, ta.sum_of_weights) == (
+            tb.main_size,
+            tb.sum_of_averages,
+            tb.sum_of_weights,
+        )
+    assert (a.g_min, a.g_max, a.n_episodes, a.return_sum, a.baseline) == (
+        b.g_min, b.g_max, b.n_episodes, b.return_sum, b.baseline)  # fmt: skip
+    for x, r in random_episodes(5, seed=9):
+        np.testing.assert_array_equal(core.process_episode(x, r), loaded.process_episode(x, r))
+    assert core.memory.baseline == loaded.memory.baseline
+
+
+def test_version_1_file_loads_with_the_defaults(tmp_path):
+    """A file written before the SPEC 8/10 settings existed (format version 1) still loads."""
+    core = filled_core()
+    path = core.save(tmp_path / "c.npz")
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"]))
+    table = meta.pop("tables")[0]
+    for k in ("return_sum", "baseline"):
+        meta.pop(k)
+    for k in ("score_range", "baseline", "baseline_rate", "form", "gamma", "backoff", "prior"):
+        meta["config"].pop(k)
+    meta.update(version=1, main_size=table["main_size"], sum_of_averages=table["sum_of_averages"])
+    arrays["meta"] = np.array(json.dumps(meta))
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    loaded = Necsa.load(path)
+    assert loaded.config == core.config
+    np.testing.assert_array_equal(loaded.memory.state().keys, core.memory.state().keys)
+    x, r = random_episodes(1, seed=4)[0]
+    np.testing.assert_array_equal(core.process_episode(x, r), loaded.process_episode(x, r))
+    make_core().load_memory(path)  # and fits a core of the same settings
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"baseline": "recent"}, "baseline must be one of all, behaviour, episode"),
+        ({"form": "multiplicative"}, "form must be one of additive, potential"),
+        ({"baseline_rate": 0.0}, "baseline_rate must be in"),
+        ({"baseline_rate": "0.1"}, "baseline_rate must be a finite number"),
+        ({"gamma": 1.5}, "gamma must be in"),
+        ({"prior": -1.0}, "prior must be a finite number >= 0"),
+        ({"prior": float("nan")}, "prior must be a finite number"),
+        ({"backoff": "yes"}, "backoff must be True or False"),
+        ({"score_range": (5.0, 1.0)}, "score_range must be a pair"),
+        ({"score_range": 3.0}, "score_range must be None or a pair"),
+    ],
+)
+def test_bad_variant_settings_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        make_core(**kw)
+
+
+@pytest.mark.parametrize("kw", [{"baseline": "episode"}, {"form": "potential"}, {"backoff": True}])
+def test_single_window_lookups_refuse_whole_episode_settings(kw):
+    core = filled_core(**kw)
+    with pytest.raises(ValueError, match="needs the whole episode"):
+        core.deltas(core.memory.state().keys[:3])
+
+
+def test_behaviour_baseline_in_batch_lookups():
+    core = filled_core(baseline="behaviour")
+    keys = core.memory.state().keys[:50]
+    scores, _ = core.memory.scores(keys)
+    assert core.memory.baseline is not None
+    np.testing.assert_allclose(core.deltas(keys), core.epsilon * (scores - core.memory.baseline))
+
+
+def test_score_range_defines_scores_from_the_first_episode():
+    core = Necsa([0.0], [1.0], grid=2, order=1, epsilon=1.0, score_range=(0.0, 10.0))
+    core.process_episode(np.zeros((4, 1)), np.ones(4))  # return 4: the range stays [0, 10]
+    assert (core.memory.g_min, core.memory.g_max) == (0.0, 10.0)
+    # cell 0: A = 4, score 0.4, c_bar 0.4 (one pattern): delta 0; a second pattern moves c_bar
+    core.process_episode(np.ones((2, 1)), np.full(2, 10.0))  # return 20: range [0, 20], cell 1 A = 20
+    out = core.process_episode(np.zeros((1, 1)), np.zeros(1))
+    np.testing.assert_allclose(out, [4 / 20 - (4 / 20 + 20 / 20) / 2])
+
+
+# ------------------------------------------------------------------ SPEC 12: auto abstraction
+def walk_episodes(n, dim=30, seed=0, length=60):
+    rng = np.random.default_rng(seed)
+    return [(np.cumsum(rng.normal(0, 0.1, (length, dim)), axis=0), rng.normal(size=length)) for _ in range(n)]
+
+
+def auto_core(**kw):
+    args = dict(low=-np.ones(30), high=np.ones(30), grid=5, order=3, projection_dim="auto", calibration_steps=200,
+                seed=1)  # fmt: skip
+    args.update(kw)
+    return Necsa(**args)
+
+
+@pytest.mark.parametrize("stop_after", [2, 5, 9])  # during the calibration, on its last episode, after it
+def test_auto_save_load_continues_bit_for_bit(tmp_path, stop_after):
+    episodes = walk_episodes(14)
+    core = auto_core(baseline="behaviour")
+    for x, r in episodes[:stop_after]:
+        core.process(x, r)
+    loaded = Necsa.load(core.save(tmp_path / "auto.npz"))
+    assert loaded.calibrating == core.calibrating
+    assert (loaded.calibration is None) == (core.calibration is None)
+    for x, r in episodes[stop_after:]:
+        a, b = core.process(x, r), loaded.process(x, r)
+        np.testing.assert_array_equal(a.revised, b.revised)
+        assert (a.calibrated is None) == (b.calibrated is None)
+    assert core.calibration == loaded.calibration and not core.calibrating
+    np.testing.assert_array_equal(core.abstraction.projection, loaded.abstraction.projection)
+    np.testing.assert_array_equal(core.memory.state().keys, loaded.memory.state().keys)
+
+
+def test_auto_calibration_is_deterministic_and_logged():
+    a, b = auto_core(), auto_core()
+    for x, r in walk_episodes(6):
+        a.process(x, r)
+        b.process(x, r)
+    assert a.calibration == b.calibration
+    cal = a.calibration
+    assert [c.dim for c in cal.candidates] == [24, 16, 12, 8, 6, 4, 3, 2, None]  # D = 30 > 24: none last
+    assert cal.steps == 240 and cal.episodes == 4  # the episode that reached 200 steps ends it
+    assert "hit rate" in cal.reason and len(a.memory) > 0  # the calibration episodes were replayed
+    assert a.memory.n_episodes == 6
+
+
+def test_auto_revise_and_add_while_calibrating():
+    core = auto_core()
+    x, r = walk_episodes(1)[0]
+    rev = core.revise(x, r)
+    np.testing.assert_array_equal(rev.revised, r)
+    with pytest.raises(ValueError, match="use process"):
+        core.add(rev)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"projection_dim": "fine"}, "projection_dim must be None or an integer"),
+        ({"target_hit_rate": 0.0}, "target_hit_rate must be in"),
+        ({"calibration_steps": 0}, "calibration_steps must be an integer >= 1"),
+        ({"calibration_steps": 2.5}, "calibration_steps must be an integer >= 1"),
+    ],
+)
+def test_bad_auto_settings_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        auto_core(**kw)

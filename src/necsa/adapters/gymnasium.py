@@ -37,6 +37,7 @@ class NecsaRewardWrapper(gym.Wrapper):
         act_dim = int(np.prod(env.action_space.shape)) if mode == "state_action" else 0
         if necsa.dim != obs_dim + act_dim:
             raise ValueError(f"the NECSA core takes width {necsa.dim}, but mode {mode!r} gives {obs_dim + act_dim}")
+        necsa.check_lookup()  # the online window is looked up at each step, with no whole episode
         self.necsa = necsa
         self.mode = mode
         self._obs = None

@@ -88,6 +88,8 @@ class NecsaReplayBuffer(ReplayBuffer):
             )
         if revision not in ("episode", "sample"):
             raise ValueError(f"revision must be 'episode' or 'sample', got {revision!r}")
+        if revision == "sample":
+            necsa.check_lookup()  # sample mode looks windows up one at a time, with no whole episode
         if measure not in ("returns", "q"):
             raise ValueError(f"measure must be 'returns' or 'q', got {measure!r}")
         if not isinstance(observation_space, spaces.Box):
@@ -124,6 +126,9 @@ class NecsaReplayBuffer(ReplayBuffer):
         self._ep_len = np.zeros(self.n_envs, dtype=np.int64)
         self.finished: list[EpisodeRecord] = []
         self.n_adds = 0  # add() calls so far
+        # sample mode with an auto abstraction: per episode finished while it calibrates, its env, slots
+        # and the add() count at each step, so that its keys can be replaced by the chosen grid's
+        self._calib_eps: list[tuple[int, np.ndarray, np.ndarray]] = []
 
     # --------------------------------------------------------------------------- SB3 hooks
     def add(self, obs, next_obs, action, reward, done, infos) -> None:
@@ -206,13 +211,26 @@ class NecsaReplayBuffer(ReplayBuffer):
         if self.revision == "episode":
             self.rewards[pos[keep], env] = rev.revised[keep]
         else:
-            n = rev.keys.shape[0]
-            self.has_key[pos[keep], env] = False
-            with_key = np.arange(t)[keep]
-            with_key = with_key[with_key < n]
-            self.pattern_keys[pos[with_key], env] = rev.keys[with_key]
-            self.has_key[pos[with_key], env] = True
+            if rev.calibrated is not None:  # the abstraction was just chosen: earlier keys are stale
+                # newest first: the buffer may have seen fewer of the calibration episodes than the core
+                pairs = zip(reversed(self._calib_eps), reversed(rev.calibrated[:-1]), strict=False)
+                for (e, p, adds), keys in pairs:
+                    self._write_keys(e, p, adds, keys)
+                self._calib_eps = []
+            adds = self.n_adds - (t - 1 - np.arange(t))  # the add() count at which each step was stored
+            self._write_keys(env, pos.copy(), adds, rev.keys)
+            if self.necsa.calibrating:
+                self._calib_eps.append((env, pos.copy(), adds))
         self.finished.append(EpisodeRecord.of(rev, self.necsa, env=env, added=self.n_adds))
+
+    def _write_keys(self, env: int, pos: np.ndarray, adds: np.ndarray, keys: np.ndarray) -> None:
+        """Store an episode's pattern keys in the slots of its steps that have not been overwritten since."""
+        j = np.arange(pos.shape[0])
+        live = self.n_adds - adds < self.buffer_size
+        self.has_key[pos[live], env] = False
+        with_key = j[live & (j < keys.shape[0])]
+        self.pattern_keys[pos[with_key], env] = keys[with_key]
+        self.has_key[pos[with_key], env] = True
 
     # --------------------------------------------------------------------------- checkpoints
     @property
@@ -223,12 +241,17 @@ class NecsaReplayBuffer(ReplayBuffer):
     def checkpoint_extra(self) -> dict[str, np.ndarray]:
         """The open episodes, which are revised when they end after a resume."""
         t = int(self._ep_len.max())
+        cal = self._calib_eps
         return {
             "extra/ep_x": self._ep_x[:, :t],
             "extra/ep_r": self._ep_r[:, :t],
             "extra/ep_pos": self._ep_pos[:, :t],
             "extra/ep_len": self._ep_len,
             "extra/n_adds": np.array(self.n_adds),
+            "extra/calib_env": np.array([e for e, _, _ in cal], dtype=np.int64),
+            "extra/calib_len": np.array([p.shape[0] for _, p, _ in cal], dtype=np.int64),
+            "extra/calib_pos": np.concatenate([p for _, p, _ in cal]) if cal else np.zeros(0, np.int64),
+            "extra/calib_adds": np.concatenate([a for _, _, a in cal]) if cal else np.zeros(0, np.int64),
         }
 
     def restore_extra(self, arrays: dict[str, np.ndarray]) -> None:
@@ -240,6 +263,13 @@ class NecsaReplayBuffer(ReplayBuffer):
         self._ep_pos[:, :t] = arrays["extra/ep_pos"]
         self._ep_len[:] = arrays["extra/ep_len"]
         self.n_adds = int(arrays["extra/n_adds"])
+        self._calib_eps = []
+        if "extra/calib_len" in arrays:  # checkpoints from before the auto abstraction have none
+            edges = np.concatenate([[0], np.cumsum(arrays["extra/calib_len"])])
+            for e, a, b in zip(arrays["extra/calib_env"], edges[:-1], edges[1:], strict=True):
+                self._calib_eps.append(
+                    (int(e), arrays["extra/calib_pos"][a:b].copy(), arrays["extra/calib_adds"][a:b].copy())
+                )
 
     def pop_finished(self) -> list[EpisodeRecord]:
         """The episodes finished since the last call (for logging)."""

@@ -48,6 +48,9 @@ class GridAbstraction:
     :param seed: seed of the projection matrix.
     :param projection: an explicit projection matrix ``(D, projection_dim)`` (used when loading a
         saved core, so that the round trip does not depend on the random generator's stream).
+    :param grid_bounds: explicit bounds ``(low, high)`` of the gridded vectors (after any projection),
+        instead of those derived from ``low``/``high`` (the adaptive abstraction of SPEC section 12
+        sets them from data).
 
     Cell index per dimension: ``clip(floor((z - l) / w), 0, N - 1)`` with ``w = (u - l) / N`` (a zero
     width counts as 1), so values outside the bounds fall in the edge cells. The cell key is the exact
@@ -63,6 +66,7 @@ class GridAbstraction:
         projection_dim: int | None = None,
         seed: int = 0,
         projection: np.ndarray | None = None,
+        grid_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.low = np.asarray(low, dtype=np.float64).copy()
         self.high = np.asarray(high, dtype=np.float64).copy()
@@ -77,10 +81,15 @@ class GridAbstraction:
                 projection = truncated_gaussian_projection(self.in_dim, projection_dim, seed)
             self.projection = np.ascontiguousarray(projection, dtype=np.float64)
             z_low, z_high = projected_bounds(self.low, self.high, self.projection)
+        if grid_bounds is not None:
+            z_low, z_high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in grid_bounds)
+            if z_low.shape != z_high.shape or z_low.shape[0] != (projection_dim or self.in_dim):
+                raise ValueError(f"grid_bounds must have {projection_dim or self.in_dim} values each")
         self.cell_low = np.ascontiguousarray(z_low, dtype=np.float64)
         width = (z_high - z_low) / self.grid
         width[width == 0] = 1.0
         self.cell_width = width
+        self.cell_high = np.ascontiguousarray(z_high, dtype=np.float64)
         self.dim = int(self.cell_low.shape[0])
         # Largest group of dimensions whose mixed-radix key is exact in a signed 64-bit integer.
         group = max(1, int(math.floor(63 * math.log(2) / math.log(self.grid))))

@@ -19,18 +19,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EpisodicMemory", "MemoryState"]
+__all__ = ["EpisodicMemory", "MemoryState", "TableState"]
 
 _MIN_RECENT = 4096
 
 
 @dataclass(frozen=True)
-class MemoryState:
-    """A plain-array snapshot of the memory in storage order (what ``Necsa.save`` writes).
+class TableState:
+    """A plain-array snapshot of one pattern table (one order ``k``), in storage order.
 
-    ``keys[:main_size]`` and ``keys[main_size:]`` are the two sorted runs; ``sum_of_averages`` is
-    the running ``sum_p A_p`` behind the mean score, kept so that a restored memory continues
-    bit for bit like the original.
+    ``keys[:main_size]`` and ``keys[main_size:]`` are the two sorted runs; ``sum_of_averages`` and
+    ``sum_of_weights`` are the running ``sum_p E_p / (eta_p + n0)`` and ``sum_p 1 / (eta_p + n0)``
+    behind the mean score (SPEC sections 5 and 10.2), kept so that a restored memory continues bit
+    for bit like the original.
     """
 
     keys: np.ndarray  # uint64; each run strictly increasing
@@ -38,9 +39,30 @@ class MemoryState:
     counts: np.ndarray  # int64, eta_p >= 1
     main_size: int
     sum_of_averages: float
+    sum_of_weights: float = 0.0
+
+
+@dataclass(frozen=True)
+class MemoryState:
+    """A plain-array snapshot of the whole memory (what ``Necsa.save`` writes).
+
+    ``tables`` holds one :class:`TableState` per stored order (one without back-off; orders 1..m
+    with it, the pattern order ``m`` last). ``keys``, ``sums``, ``counts``, ``main_size`` and
+    ``sum_of_averages`` are those of the last table.
+    """
+
+    tables: tuple[TableState, ...]
     g_min: float
     g_max: float
     n_episodes: int
+    return_sum: float = 0.0  # sum of the episode returns added (G_mean = return_sum / n_episodes)
+    baseline: float | None = None  # the behaviour baseline b (SPEC 10.3), None while unset
+
+    keys = property(lambda self: self.tables[-1].keys)
+    sums = property(lambda self: self.tables[-1].sums)
+    counts = property(lambda self: self.tables[-1].counts)
+    main_size = property(lambda self: self.tables[-1].main_size)
+    sum_of_averages = property(lambda self: self.tables[-1].sum_of_averages)
 
 
 _MIN_INDEXED = 4096  # runs shorter than this use a plain binary search
@@ -131,172 +153,97 @@ class _Run:
         self._build_directory()
 
 
-class EpisodicMemory:
-    """Pattern key -> (sum of episode returns ``E_p``, occurrence count ``eta_p``).
+class _Table:
+    """The patterns of one order: two sorted runs and the running sums behind their mean score."""
 
-    Every occurrence of a pattern in an episode counts (SPEC section 5, "ours"): a pattern seen
-    three times in an episode with return ``G`` gains ``3 G`` in ``E_p`` and 3 in ``eta_p``.
-    """
+    __slots__ = ("main", "recent", "sum_a", "sum_w")
 
-    def __init__(self, score_range: tuple[float, float] | None = None) -> None:
-        """:param score_range: ``None`` (G_min/G_max are the returns seen) or ``(lo, hi)``: the range
-        starts at ``[lo, hi]`` and only widens (the authors' code, SPEC section 8)."""
-        self._main = _Run(indexed=True)
-        self._recent = _Run()
-        self.g_min, self.g_max = (math.inf, -math.inf) if score_range is None else map(float, score_range)
-        self.n_episodes = 0
-        self._sum_avg = 0.0  # sum over patterns of A_p = E_p / eta_p
+    def __init__(self) -> None:
+        self.main = _Run(indexed=True)
+        self.recent = _Run()
+        self.sum_a = 0.0  # sum_p E_p / (eta_p + n0): with n0 = 0 the sum of the pattern averages A_p
+        self.sum_w = 0.0  # sum_p 1 / (eta_p + n0), kept only when n0 > 0
 
-    # ----------------------------------------------------------------------------- queries
     def __len__(self) -> int:
-        return len(self._main) + len(self._recent)
+        return len(self.main) + len(self.recent)
 
-    @property
-    def return_range(self) -> float:
-        """``G_max - G_min``, or 0 while fewer than two distinct returns have been seen."""
-        return self.g_max - self.g_min if self.g_max > self.g_min else 0.0
-
-    @property
-    def mean_score(self) -> float:
-        """``c_bar``: the unweighted mean score over all stored patterns (0 when undefined)."""
-        n = len(self)
-        span = self.return_range
-        if n == 0 or span == 0.0:
-            return 0.0
-        return min(1.0, max(0.0, (self._sum_avg / n - self.g_min) / span))
-
-    def _locate(self, q: np.ndarray):
+    def locate(self, q: np.ndarray):
         """Positions and presence of keys ``q`` in the main run and (where not in main) the recent run."""
-        pos_m, in_m = self._main.find(q)
-        pos_r, in_r = self._recent.find(q)
+        pos_m, in_m = self.main.find(q)
+        pos_r, in_r = self.recent.find(q)
         in_r &= ~in_m
         return pos_m, in_m, pos_r, in_r
 
-    def _gather(self, located) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def gather(self, located) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sums, counts (1 where absent, so that ``s / c`` is defined) and presence of located keys."""
         pos_m, in_m, pos_r, in_r = located
-        main, recent = self._main, self._recent
+        main, recent = self.main, self.recent
         s = np.where(in_m, main.sums[pos_m] if len(main) else 0.0, recent.sums[pos_r] if len(recent) else 0.0)
         c = np.where(in_m, main.counts[pos_m] if len(main) else 1, recent.counts[pos_r] if len(recent) else 1)
         found = in_m | in_r
         c[~found] = 1
         return s, c, found
 
-    def _scores(self, s, c, found) -> np.ndarray:
-        """``c_p = clip((A_p - G_min) / (G_max - G_min), 0, 1)``, 0 where absent or with no return range."""
-        span = self.return_range
-        if span == 0.0:
-            return np.zeros(found.shape[0])
-        return np.where(found, np.clip((s / c - self.g_min) / span, 0.0, 1.0), 0.0)
+    def add(self, u, add, cnt, located, n0: float, exact: float | None) -> None:
+        """Add ``add`` to the return sums and ``cnt`` to the counts of the unique keys ``u``.
 
-    def _deltas(self, s, c, found, epsilon: float) -> np.ndarray:
-        if self.return_range == 0.0 or not found.any():
-            return np.zeros(found.shape[0])
-        return np.where(found, epsilon * (self._scores(s, c, found) - self.mean_score), 0.0)
-
-    def lookup(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Average return ``A_p`` of each key (0 where absent) and whether it is stored."""
-        s, c, found = self._gather(self._locate(np.asarray(keys, dtype=np.uint64)))
-        return np.where(found, s / c, 0.0), found
-
-    def scores(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Reward confidence scores ``c_p`` in [0, 1] (0 where absent) and whether each key is stored."""
-        s, c, found = self._gather(self._locate(np.asarray(keys, dtype=np.uint64)))
-        return self._scores(s, c, found), found
-
-    def deltas(self, keys: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
-        """Reward deltas ``epsilon * (c_p - c_bar)`` (0 for absent keys) and the found mask."""
-        s, c, found = self._gather(self._locate(np.asarray(keys, dtype=np.uint64)))
-        return self._deltas(s, c, found, epsilon), found
-
-    # ----------------------------------------------------------------------------- updates
-    def add_episode(self, keys: np.ndarray, episode_return: float, values: np.ndarray | None = None) -> None:
-        """ADD / UPDATE: count every occurrence of each key with the episode's raw return.
-
-        An episode without any full window (``keys`` empty) still updates ``G_min`` / ``G_max``.
-        With ``values`` (one per key, the Q-value measurement of SPEC section 9), each occurrence adds
-        its own value instead of the return, and the normalising range is that of the values.
+        ``exact``: the return that every occurrence added (a new key's average is then exactly it).
         """
-        self._update(keys, episode_return, None, values)
-
-    def revise_and_add(
-        self, keys: np.ndarray, episode_return: float, epsilon: float, values: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """``deltas(keys, epsilon)`` with the memory as it stands, then ``add_episode`` — in one pass.
-
-        Returns the deltas and the found mask, exactly as :meth:`deltas` would before the update.
-        """
-        return self._update(keys, episode_return, float(epsilon), values)
-
-    def _update(self, keys, episode_return, epsilon, values=None):
-        g = float(episode_return)
-        if not math.isfinite(g):
-            raise ValueError(f"episode return must be finite, got {g!r}")
-        q = np.asarray(keys, dtype=np.uint64)
-        u, inv, cnt = np.unique(q, return_inverse=True, return_counts=True)
-        if values is None:  # every occurrence adds the return: the sum per key is g * count
-            add = g * cnt
-            lo = hi = g
-        else:  # every occurrence adds its own value (the Q-value measurement)
-            values = np.asarray(values, dtype=np.float64)
-            if values.shape != q.shape or not np.isfinite(values).all():
-                raise ValueError(f"values must be finite with one per key, shape {q.shape}, got {values.shape}")
-            add = np.bincount(inv, weights=values, minlength=u.shape[0])
-            lo, hi = (float(values.min()), float(values.max())) if values.size else (math.inf, -math.inf)
-        main, recent = self._main, self._recent
-        located = self._locate(u)
         pos_m, in_m, pos_r, in_r = located
-        out = None
-        if epsilon is not None:
-            s, c, found = self._gather(located)
-            out = (self._deltas(s, c, found, epsilon)[inv], found[inv])
-        self.g_min = min(self.g_min, lo)
-        self.g_max = max(self.g_max, hi)
-        self.n_episodes += 1
-        if u.shape[0] == 0:
-            return out
-        for run, pos, present in ((main, pos_m, in_m), (recent, pos_r, in_r)):
+        for run, pos, present in ((self.main, pos_m, in_m), (self.recent, pos_r, in_r)):
             if present.any():
                 p = pos[present]
-                old = run.sums[p] / run.counts[p]
-                run.sums[p] += add[present]
-                run.counts[p] += cnt[present]
-                self._sum_avg += float((run.sums[p] / run.counts[p] - old).sum())
+                if n0 == 0.0:
+                    old = run.sums[p] / run.counts[p]
+                    run.sums[p] += add[present]
+                    run.counts[p] += cnt[present]
+                    self.sum_a += float((run.sums[p] / run.counts[p] - old).sum())
+                else:
+                    old_w = 1.0 / (run.counts[p] + n0)
+                    old = run.sums[p] * old_w
+                    run.sums[p] += add[present]
+                    run.counts[p] += cnt[present]
+                    new_w = 1.0 / (run.counts[p] + n0)
+                    self.sum_a += float((run.sums[p] * new_w - old).sum())
+                    self.sum_w += float((new_w - old_w).sum())
         new = ~(in_m | in_r)
         if new.any():
             new_cnt = cnt[new].astype(np.int64)
-            recent.insert(u[new], add[new], new_cnt)
-            # a new key's average is g exactly (not g * count / count) when it adds the return
-            self._sum_avg += g * int(new_cnt.shape[0]) if values is None else float((add[new] / new_cnt).sum())
-            if len(recent) > max(_MIN_RECENT, 64 * math.isqrt(len(main))):
-                self._merge()
-        return out
+            self.recent.insert(u[new], add[new], new_cnt)
+            if n0 == 0.0:
+                # a new key's average is g exactly (not g * count / count) when it adds the return
+                self.sum_a += exact * int(new_cnt.shape[0]) if exact is not None else float((add[new] / new_cnt).sum())
+            else:
+                w = 1.0 / (new_cnt + n0)
+                self.sum_a += float((add[new] * w).sum())
+                self.sum_w += float(w.sum())
+            if len(self.recent) > max(_MIN_RECENT, 64 * math.isqrt(len(self.main))):
+                self.merge(n0)
 
-    def _merge(self) -> None:
-        """Fold the recent run into the main run, and recompute ``sum A_p`` exactly."""
-        r = self._recent
-        self._main.insert(r.keys, r.sums, r.counts)
-        self._recent = _Run()
-        self._sum_avg = float((self._main.sums / self._main.counts).sum())
+    def merge(self, n0: float) -> None:
+        """Fold the recent run into the main run, and recompute the running sums exactly."""
+        r = self.recent
+        self.main.insert(r.keys, r.sums, r.counts)
+        self.recent = _Run()
+        if n0 == 0.0:
+            self.sum_a = float((self.main.sums / self.main.counts).sum())
+        else:
+            w = 1.0 / (self.main.counts + n0)
+            self.sum_a, self.sum_w = float((self.main.sums * w).sum()), float(w.sum())
 
-    # ----------------------------------------------------------------------------- state
-    def state(self) -> MemoryState:
-        """A snapshot (copies) of the whole memory, in storage order."""
-        m, r = self._main, self._recent
-        return MemoryState(
+    def state(self) -> TableState:
+        m, r = self.main, self.recent
+        return TableState(
             keys=np.concatenate([m.keys, r.keys]),
             sums=np.concatenate([m.sums, r.sums]),
             counts=np.concatenate([m.counts, r.counts]),
             main_size=len(m),
-            sum_of_averages=self._sum_avg,
-            g_min=self.g_min,
-            g_max=self.g_max,
-            n_episodes=self.n_episodes,
+            sum_of_averages=self.sum_a,
+            sum_of_weights=self.sum_w,
         )
 
     @classmethod
-    def from_state(cls, state: MemoryState) -> EpisodicMemory:
-        """Rebuild a memory from a snapshot, checking that it is consistent."""
+    def from_state(cls, state: TableState) -> _Table:
         keys = np.asarray(state.keys)
         sums = np.asarray(state.sums)
         counts = np.asarray(state.counts)
@@ -316,25 +263,222 @@ class EpisodicMemory:
             raise ValueError("memory runs share keys: the file is corrupt")
         if n and (counts.min() < 1 or not np.isfinite(sums).all()):
             raise ValueError("memory has counts below 1 or non-finite return sums: the file is corrupt")
-        if n and not (state.g_min <= state.g_max):
+        if not (math.isfinite(state.sum_of_averages) and math.isfinite(state.sum_of_weights)):
+            raise ValueError("memory's running sums are not finite: the file is corrupt")
+        t = cls()
+        t.main = _Run(keys[:k].copy(), sums[:k].copy(), counts[:k].copy(), indexed=True)
+        t.recent = _Run(keys[k:].copy(), sums[k:].copy(), counts[k:].copy())
+        t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
+        return t
+
+
+class EpisodicMemory:
+    """Pattern key -> (sum of episode returns ``E_p``, occurrence count ``eta_p``), one table per order.
+
+    Every occurrence of a pattern in an episode counts (SPEC section 5, "ours"): a pattern seen
+    three times in an episode with return ``G`` gains ``3 G`` in ``E_p`` and 3 in ``eta_p``.
+
+    :param score_range: ``None`` (``G_min``/``G_max`` are the returns seen) or ``(lo, hi)``: the
+        range starts at ``[lo, hi]`` and only widens (the authors' code, SPEC section 8).
+    :param prior: ``n0 >= 0`` pseudo-occurrences at the mean return ``G_mean``:
+        ``A_p = (E_p + n0 G_mean) / (eta_p + n0)`` (SPEC section 10.2; 0 is section 5).
+    :param tables: how many pattern tables (orders) the memory holds: 1, or ``m`` with back-off
+        (table ``k - 1`` holds the order-``k`` patterns). They share ``G_min``, ``G_max``,
+        ``G_mean`` and the episode count. The single-table methods (``lookup``, ``scores``,
+        ``deltas``, ``mean_score``, ``len``) are those of the last table.
+    """
+
+    def __init__(self, score_range: tuple[float, float] | None = None, prior: float = 0.0, tables: int = 1) -> None:
+        self.prior = float(prior)
+        self._tables = [_Table() for _ in range(int(tables))]
+        self.g_min, self.g_max = (math.inf, -math.inf) if score_range is None else map(float, score_range)
+        self.n_episodes = 0
+        self.return_sum = 0.0  # sum of the episode returns added
+        self.baseline: float | None = None  # the behaviour baseline b (SPEC 10.3), kept by the core
+
+    # ----------------------------------------------------------------------------- queries
+    def __len__(self) -> int:
+        return len(self._tables[-1])
+
+    @property
+    def n_tables(self) -> int:
+        return len(self._tables)
+
+    def table_sizes(self) -> list[int]:
+        """Patterns stored per table (per order with back-off, order 1 first)."""
+        return [len(t) for t in self._tables]
+
+    @property
+    def return_range(self) -> float:
+        """``G_max - G_min``, or 0 while fewer than two distinct returns have been seen."""
+        return self.g_max - self.g_min if self.g_max > self.g_min else 0.0
+
+    @property
+    def g_mean(self) -> float:
+        """``G_mean``: the mean of the episode returns added so far (0 before the first)."""
+        return self.return_sum / self.n_episodes if self.n_episodes else 0.0
+
+    @property
+    def mean_score(self) -> float:
+        """``c_bar``: the unweighted mean score over all stored patterns (0 when undefined)."""
+        return self.mean_scores()[-1]
+
+    def mean_scores(self) -> list[float]:
+        """``c_bar`` of each table (order 1 first with back-off)."""
+        return [self._mean_score(t) for t in self._tables]
+
+    def _mean_score(self, table: _Table) -> float:
+        n = len(table)
+        span = self.return_range
+        if n == 0 or span == 0.0:
+            return 0.0
+        mean_a = table.sum_a / n if self.prior == 0.0 else (table.sum_a + self.prior * self.g_mean * table.sum_w) / n
+        return min(1.0, max(0.0, (mean_a - self.g_min) / span))
+
+    def _averages(self, s, c, found) -> np.ndarray:
+        if self.prior == 0.0:
+            return s / c
+        return np.where(found, (s + self.prior * self.g_mean) / (c + self.prior), s / c)
+
+    def _scores(self, s, c, found) -> np.ndarray:
+        """``c_p = clip((A_p - G_min) / (G_max - G_min), 0, 1)``, 0 where absent or with no return range."""
+        span = self.return_range
+        if span == 0.0:
+            return np.zeros(found.shape[0])
+        return np.where(found, np.clip((self._averages(s, c, found) - self.g_min) / span, 0.0, 1.0), 0.0)
+
+    def _find(self, keys, table: int = -1):
+        t = self._tables[table]
+        return t.gather(t.locate(np.asarray(keys, dtype=np.uint64)))
+
+    def lookup(self, keys: np.ndarray, table: int = -1) -> tuple[np.ndarray, np.ndarray]:
+        """Average return ``A_p`` of each key (0 where absent) and whether it is stored."""
+        s, c, found = self._find(keys, table)
+        return np.where(found, self._averages(s, c, found), 0.0), found
+
+    def scores(self, keys: np.ndarray, table: int = -1) -> tuple[np.ndarray, np.ndarray]:
+        """Reward confidence scores ``c_p`` in [0, 1] (0 where absent) and whether each key is stored."""
+        s, c, found = self._find(keys, table)
+        return self._scores(s, c, found), found
+
+    def deltas(self, keys: np.ndarray, epsilon: float, baseline: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Reward deltas ``epsilon * (c_p - b)`` (0 for absent keys) and the found mask.
+
+        ``b`` is ``c_bar`` (the paper), or ``baseline`` where given.
+        """
+        s, c, found = self._find(keys)
+        if self.return_range == 0.0 or not found.any():
+            return np.zeros(found.shape[0]), found
+        b = self.mean_score if baseline is None else baseline
+        return np.where(found, epsilon * (self._scores(s, c, found) - b), 0.0), found
+
+    # ----------------------------------------------------------------------------- updates
+    def observe(self, keys: list[np.ndarray], episode_return: float, values: list[np.ndarray] | None = None,
+                add: bool = True) -> list[tuple[np.ndarray, np.ndarray, float]]:  # fmt: skip
+        """The scores, found masks and ``c_bar`` of each table's ``keys`` as the memory stands, then ADD/UPDATE.
+
+        ``keys`` holds one array per table. Every occurrence of a key adds the episode's raw return,
+        or, with ``values`` (one array per table, one value per key: the Q-value measurement), its own
+        value, and the normalising range is that of the values. An episode without any full window
+        still updates ``G_min`` / ``G_max``. With ``add=False`` nothing changes (a lookup only).
+        """
+        if len(keys) != len(self._tables):
+            raise ValueError(f"give one key array per table: {len(self._tables)}, got {len(keys)}")
+        g = float(episode_return)
+        if not math.isfinite(g):
+            raise ValueError(f"episode return must be finite, got {g!r}")
+        if values is not None and self.prior != 0.0:
+            raise ValueError("prior > 0 shrinks towards the mean episode return: it cannot score per-step values")
+        prepared, out = [], []
+        lo, hi = g, g
+        if values is not None:  # the normalising range is that of the values
+            flat = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1) for v in values])
+            lo, hi = (float(flat.min()), float(flat.max())) if flat.size else (math.inf, -math.inf)
+        for i, (table, k) in enumerate(zip(self._tables, keys, strict=True)):
+            q = np.asarray(k, dtype=np.uint64)
+            u, inv, cnt = np.unique(q, return_inverse=True, return_counts=True)
+            if values is None:  # every occurrence adds the return: the sum per key is g * count
+                total = g * cnt
+            else:  # every occurrence adds its own value (the Q-value measurement)
+                v = np.asarray(values[i], dtype=np.float64)
+                if v.shape != q.shape or not np.isfinite(v).all():
+                    raise ValueError(f"values must be finite with one per key, shape {q.shape}, got {v.shape}")
+                total = np.bincount(inv, weights=v, minlength=u.shape[0])
+            located = table.locate(u)
+            s, c, found = table.gather(located)
+            out.append((self._scores(s, c, found)[inv], found[inv], self._mean_score(table)))
+            prepared.append((u, total, cnt, located))
+        if not add:
+            return out
+        self.g_min = min(self.g_min, lo)
+        self.g_max = max(self.g_max, hi)
+        self.n_episodes += 1
+        self.return_sum += g
+        for table, (u, total, cnt, located) in zip(self._tables, prepared, strict=True):
+            if u.shape[0]:
+                table.add(u, total, cnt, located, self.prior, g if values is None else None)
+        return out
+
+    def add_episode(self, keys: np.ndarray, episode_return: float, values: np.ndarray | None = None) -> None:
+        """ADD / UPDATE one table's keys (a single-table memory): see :meth:`observe`."""
+        self.observe([keys], episode_return, None if values is None else [values])
+
+    def revise_and_add(
+        self, keys: np.ndarray, episode_return: float, epsilon: float, values: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``deltas(keys, epsilon)`` with the memory as it stands, then ``add_episode`` — in one pass.
+
+        Returns the deltas and the found mask, exactly as :meth:`deltas` would before the update.
+        """
+        span = self.return_range
+        ((score, found, c_bar),) = self.observe([keys], episode_return, None if values is None else [values])
+        if span == 0.0 or not found.any():
+            return np.zeros(found.shape[0]), found
+        return np.where(found, float(epsilon) * (score - c_bar), 0.0), found
+
+    def _merge(self) -> None:
+        """Fold every table's recent run into its main run (done by itself as the recent runs grow)."""
+        for t in self._tables:
+            t.merge(self.prior)
+
+    # ----------------------------------------------------------------------------- state
+    def state(self) -> MemoryState:
+        """A snapshot (copies) of the whole memory, in storage order."""
+        return MemoryState(
+            tables=tuple(t.state() for t in self._tables),
+            g_min=self.g_min,
+            g_max=self.g_max,
+            n_episodes=self.n_episodes,
+            return_sum=self.return_sum,
+            baseline=self.baseline,
+        )
+
+    @classmethod
+    def from_state(cls, state: MemoryState, prior: float = 0.0) -> EpisodicMemory:
+        """Rebuild a memory from a snapshot, checking that it is consistent."""
+        tables = [_Table.from_state(t) for t in state.tables]
+        if not tables:
+            raise ValueError("memory has no pattern table: the file is corrupt")
+        if any(len(t) for t in tables) and not (state.g_min <= state.g_max):
             raise ValueError("memory has patterns but no return range: the file is corrupt")
-        if not math.isfinite(state.sum_of_averages):
-            raise ValueError("memory's sum of averages is not finite: the file is corrupt")
-        m = cls()
-        m._main = _Run(keys[:k].copy(), sums[:k].copy(), counts[:k].copy(), indexed=True)
-        m._recent = _Run(keys[k:].copy(), sums[k:].copy(), counts[k:].copy())
+        if not math.isfinite(state.return_sum) or (state.baseline is not None and not math.isfinite(state.baseline)):
+            raise ValueError("memory's return sum or baseline is not finite: the file is corrupt")
+        m = cls(prior=prior, tables=len(tables))
+        m._tables = tables
         m.g_min, m.g_max, m.n_episodes = float(state.g_min), float(state.g_max), int(state.n_episodes)
-        m._sum_avg = float(state.sum_of_averages)
+        m.return_sum = float(state.return_sum)
+        m.baseline = None if state.baseline is None else float(state.baseline)
         return m
 
-    def counts(self) -> np.ndarray:
+    def counts(self, table: int = -1) -> np.ndarray:
         """Occurrence counts ``eta_p`` of all stored patterns (for visit-density statistics)."""
-        return np.concatenate([self._main.counts, self._recent.counts])
+        t = self._tables[table]
+        return np.concatenate([t.main.counts, t.recent.counts])
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the memory's arrays."""
-        return self._main.nbytes + self._recent.nbytes
+        return sum(t.main.nbytes + t.recent.nbytes for t in self._tables)
 
     def __repr__(self) -> str:
         return (

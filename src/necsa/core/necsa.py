@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -13,10 +12,18 @@ from pathlib import Path
 import numpy as np
 
 from necsa.core.abstraction import GridAbstraction
+from necsa.core.calibration import Calibration, abstraction_for, calibrate
 from necsa.core.hashing import pattern_keys
-from necsa.core.memory import EpisodicMemory, MemoryState
+from necsa.core.memory import EpisodicMemory, MemoryState, TableState
+from necsa.io import atomic_savez
 
-__all__ = ["Necsa", "NecsaConfig", "Revision", "FORMAT_VERSION"]
+__all__ = ["Necsa", "NecsaConfig", "Revision", "FORMAT_VERSION", "BASELINES", "FORMS"]
+
+BASELINES = ("all", "behaviour", "episode")  # SPEC 10.3
+FORMS = ("additive", "potential")  # SPEC 10.5
+# settings that change how rewards are revised but not what the memory holds (a saved memory may
+# be loaded into a core that differs in them)
+_REVISION_ONLY = ("epsilon", "baseline", "baseline_rate", "form", "gamma")
 
 FORMAT_VERSION = 2  # 2: settings of SPEC 8-10 in the config; version 1 files load with their defaults
 _READABLE_VERSIONS = (1, 2)
@@ -34,6 +41,13 @@ def _check_finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name} holds a non-finite value ({value}) at step {where[0]}, dimension {where[1]}")
 
 
+def _real(name: str, v) -> float:
+    """``v`` as a finite float, or a ValueError naming the setting."""
+    if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    return float(v)
+
+
 @dataclass(frozen=True)
 class NecsaConfig:
     """Settings of a NECSA core, validated at construction.
@@ -43,11 +57,26 @@ class NecsaConfig:
     :param grid: intervals per dimension ``N`` (``>= 2``).
     :param order: pattern length ``m`` in steps (``>= 1``).
     :param epsilon: revision multiplier (``>= 0``); ``r_hat = r + epsilon * (c_p - c_bar)``.
-    :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection).
+    :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection), or
+        ``"auto"``: choose the projection and its bounds on the first ``calibration_steps`` steps
+        so that patterns recur at ``target_hit_rate`` (SPEC section 12).
     :param seed: seed of the projection matrix.
+    :param target_hit_rate: the cross-episode hit rate the ``auto`` calibration aims for, in ``(0, 1]``.
+    :param calibration_steps: steps kept for the ``auto`` calibration (every delta is 0 until then).
     :param score_range: ``None`` (the paper: ``G_min``/``G_max`` are the smallest and largest
         returns seen) or ``(lo, hi)`` with ``lo < hi`` (the authors' code: the range starts at
         ``[lo, hi]`` and only widens), SPEC section 8.
+    :param baseline: what a window's score is compared with (SPEC 10.3): ``"all"`` (the paper:
+        ``c_bar`` of all stored patterns), ``"behaviour"`` (a moving average of the agent's own
+        episodes' mean scores), ``"episode"`` (the mean score of this episode's found windows).
+    :param baseline_rate: the rate ``beta`` in ``(0, 1]`` of the ``behaviour`` moving average.
+    :param form: ``"additive"`` (the paper: ``delta_t = epsilon Phi_t``) or ``"potential"``
+        (``delta_t = epsilon (gamma Phi_{t+1} - Phi_t)``, potential-based shaping), SPEC 10.5.
+    :param gamma: the discount of the ``potential`` form (pass the learner's discount).
+    :param backoff: keep the patterns of every order ``1..m`` and revise each step by the longest
+        one in memory (SPEC 10.1).
+    :param prior: ``n0 >= 0`` pseudo-occurrences at the mean return: ``A_p = (E_p + n0 G_mean) /
+        (eta_p + n0)`` (SPEC 10.2).
     """
 
     low: tuple[float, ...]
@@ -55,9 +84,17 @@ class NecsaConfig:
     grid: int = 5
     order: int = 3
     epsilon: float = 1.0
-    projection_dim: int | None = None
+    projection_dim: int | str | None = None
     seed: int = 0
     score_range: tuple[float, float] | None = None
+    target_hit_rate: float = 0.2
+    calibration_steps: int = 10_000
+    baseline: str = "all"
+    baseline_rate: float = 0.05
+    form: str = "additive"
+    gamma: float = 0.99
+    backoff: bool = False
+    prior: float = 0.0
     dim: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -84,10 +121,17 @@ class NecsaConfig:
             raise ValueError(f"order must be an integer >= 1 (steps per pattern), got {self.order!r}")
         if not math.isfinite(self.epsilon) or self.epsilon < 0:
             raise ValueError(f"epsilon must be a finite number >= 0, got {self.epsilon!r}")
-        if self.projection_dim is not None and (
-            int(self.projection_dim) != self.projection_dim or self.projection_dim < 1
-        ):
-            raise ValueError(f"projection_dim must be None or an integer >= 1, got {self.projection_dim!r}")
+        pd = self.projection_dim
+        if pd is not None and pd != "auto" and (isinstance(pd, bool) or not isinstance(pd, int | np.integer) or pd < 1):
+            raise ValueError(f"projection_dim must be None or an integer >= 1 (or 'auto'), got {pd!r}")
+        target = _real("target_hit_rate", self.target_hit_rate)
+        if not 0.0 < target <= 1.0:
+            raise ValueError(f"target_hit_rate must be in (0, 1] (a fraction of windows), got {target!r}")
+        object.__setattr__(self, "target_hit_rate", target)
+        k = self.calibration_steps
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+            raise ValueError(f"calibration_steps must be an integer >= 1, got {k!r}")
+        object.__setattr__(self, "calibration_steps", int(k))
         if self.score_range is not None:
             try:
                 lo, hi = (float(v) for v in self.score_range)
@@ -98,13 +142,30 @@ class NecsaConfig:
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                 raise ValueError(f"score_range must be a pair (lo, hi) of finite numbers with lo < hi, got {lo}, {hi}")
             object.__setattr__(self, "score_range", (lo, hi))
+        if self.baseline not in BASELINES:
+            raise ValueError(f"baseline must be one of {', '.join(BASELINES)}, got {self.baseline!r}")
+        if self.form not in FORMS:
+            raise ValueError(f"form must be one of {', '.join(FORMS)}, got {self.form!r}")
+        rate = _real("baseline_rate", self.baseline_rate)
+        if not 0.0 < rate <= 1.0:
+            raise ValueError(f"baseline_rate must be in (0, 1] (the behaviour moving average's rate), got {rate!r}")
+        gamma = _real("gamma", self.gamma)
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1] (the learner's discount), got {gamma!r}")
+        if not isinstance(self.backoff, bool | np.bool_):
+            raise ValueError(f"backoff must be True or False, got {self.backoff!r}")
+        prior = _real("prior", self.prior)
+        if prior < 0:
+            raise ValueError(f"prior must be a finite number >= 0 (pseudo-occurrences n0), got {prior!r}")
+        for name, v in (("baseline_rate", rate), ("gamma", gamma), ("prior", prior), ("backoff", bool(self.backoff))):
+            object.__setattr__(self, name, v)
         object.__setattr__(self, "low", tuple(float(v) for v in low))
         object.__setattr__(self, "high", tuple(float(v) for v in high))
         object.__setattr__(self, "grid", int(self.grid))
         object.__setattr__(self, "order", int(self.order))
         object.__setattr__(self, "epsilon", float(self.epsilon))
         object.__setattr__(self, "seed", int(self.seed))
-        if self.projection_dim is not None:
+        if self.projection_dim is not None and self.projection_dim != "auto":
             object.__setattr__(self, "projection_dim", int(self.projection_dim))
         object.__setattr__(self, "dim", int(low.shape[0]))
 
@@ -123,9 +184,16 @@ class Revision:
 
     :ivar revised: revised rewards, shape ``(T,)``.
     :ivar deltas: ``revised - rewards``, shape ``(T,)`` (0 for steps without a full window).
-    :ivar keys: pattern key of the window starting at each step, shape ``(max(T - m + 1, 0),)``.
-    :ivar found: whether each window's pattern was in memory before this episode.
+    :ivar keys: pattern key of the order-``m`` window starting at each step, shape ``(max(T - m + 1, 0),)``.
+    :ivar found: whether each window's pattern was in memory before this episode: one per order-``m``
+        window, or with back-off one per step (whether any order's window starting there was found).
     :ivar episode_return: undiscounted sum of the raw rewards (correctly rounded, ``math.fsum``).
+    :ivar orders: the keys of every stored order (order 1 first with back-off; ``(keys,)`` without).
+    :ivar window_score: the mean score ``s_t`` of the found windows (None when none was found or the
+        scores were undefined): what the ``behaviour`` baseline averages.
+    :ivar calibrated: set only on the episode that ended an ``auto`` calibration: the order-``m``
+        keys of every calibration episode (this one last) with the chosen abstraction, so that a
+        replay buffer can replace the keys it stored for them.
     """
 
     revised: np.ndarray
@@ -133,6 +201,9 @@ class Revision:
     keys: np.ndarray
     found: np.ndarray
     episode_return: float
+    orders: tuple[np.ndarray, ...] = ()
+    window_score: float | None = None
+    calibrated: tuple[np.ndarray, ...] | None = None
 
     @property
     def hit_rate(self) -> float:
@@ -143,6 +214,17 @@ class Revision:
     def mean_abs_delta(self) -> float:
         """Mean absolute reward change over the episode's steps."""
         return float(np.abs(self.deltas).mean()) if self.deltas.shape[0] else 0.0
+
+    @property
+    def mean_delta(self) -> float:
+        """Mean (signed) reward change over the episode's steps: the familiarity bias shows here."""
+        return float(self.deltas.mean()) if self.deltas.shape[0] else 0.0
+
+    @property
+    def positive_fraction(self) -> float:
+        """Of the steps whose reward was changed, the fraction changed upwards (0 if none was)."""
+        changed = np.count_nonzero(self.deltas)
+        return float(np.count_nonzero(self.deltas > 0) / changed) if changed else 0.0
 
 
 class Necsa:
@@ -162,6 +244,8 @@ class Necsa:
     :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection).
     :param seed: seed of the projection matrix.
     :param score_range: ``None`` (returns seen) or ``(lo, hi)``, the initial return range (SPEC 8).
+    :param baseline, baseline_rate, form, gamma, backoff, prior: the variants of SPEC section 10
+        (keyword only; the defaults are the paper's method), see :class:`NecsaConfig`.
     """
 
     def __init__(
@@ -171,10 +255,18 @@ class Necsa:
         grid: int = 5,
         order: int = 3,
         epsilon: float = 1.0,
-        projection_dim: int | None = None,
+        projection_dim: int | str | None = None,
         seed: int = 0,
         score_range: tuple[float, float] | None = None,
         *,
+        target_hit_rate: float = 0.2,
+        calibration_steps: int = 10_000,
+        baseline: str = "all",
+        baseline_rate: float = 0.05,
+        form: str = "additive",
+        gamma: float = 0.99,
+        backoff: bool = False,
+        prior: float = 0.0,
         _projection: np.ndarray | None = None,
     ) -> None:
         self.config = NecsaConfig(
@@ -186,12 +278,26 @@ class Necsa:
             projection_dim=projection_dim,
             seed=seed,
             score_range=score_range,
+            target_hit_rate=target_hit_rate,
+            calibration_steps=calibration_steps,
+            baseline=baseline,
+            baseline_rate=baseline_rate,
+            form=form,
+            gamma=gamma,
+            backoff=backoff,
+            prior=prior,
         )
         c = self.config
-        self.abstraction = GridAbstraction(
-            np.asarray(c.low), np.asarray(c.high), c.grid, c.projection_dim, c.seed, projection=_projection
-        )
-        self.memory = EpisodicMemory(c.score_range)
+        self.calibration: Calibration | None = None  # the auto abstraction's choice, once made
+        self._calibration_data: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] | None = None
+        if c.projection_dim == "auto":  # until calibrated: the given bounds, no projection (keys unused)
+            self.abstraction = GridAbstraction(np.asarray(c.low), np.asarray(c.high), c.grid)
+            self._calibration_data = []
+        else:
+            self.abstraction = GridAbstraction(
+                np.asarray(c.low), np.asarray(c.high), c.grid, c.projection_dim, c.seed, projection=_projection
+            )
+        self.memory = EpisodicMemory(c.score_range, c.prior, tables=c.order if c.backoff else 1)
 
     # ------------------------------------------------------------------ settings
     @property
@@ -233,33 +339,168 @@ class Necsa:
         """Grid-cell key of each step of ``x`` (shape ``(T,)``, uint64)."""
         return self.abstraction.cell_keys(self._check_x(x))
 
-    def deltas(self, keys) -> np.ndarray:
-        """Batch lookup for replay buffers: ``epsilon * (c_p - c_bar)`` per key, 0 for unknown keys."""
-        return self.memory.deltas(np.asarray(keys, dtype=np.uint64), self.epsilon)[0]
+    def check_lookup(self) -> None:
+        """Raise a ValueError naming the setting if revising single windows (:meth:`deltas`) cannot work.
 
-    def _episode(self, x, rewards) -> tuple[np.ndarray, np.ndarray, float]:
+        The ``sample`` replay-buffer mode and the online wrapper look windows up one at a time, with
+        no whole episode: the ``episode`` baseline, the ``potential`` form and back-off need one.
+        """
+        c = self.config
+        for bad, name in (
+            (c.baseline == "episode", "baseline='episode' (the mean over the whole episode)"),
+            (c.form == "potential", "form='potential' (the next step's window)"),
+            (c.backoff, "backoff=True (the windows of every order)"),
+        ):
+            if bad:
+                raise ValueError(
+                    f"{name} needs the whole episode at revision time: revise whole episodes "
+                    "(process / the 'episode' revision mode) or leave the setting at its default"
+                )
+
+    def deltas(self, keys) -> np.ndarray:
+        """Batch lookup for replay buffers: ``epsilon * (c_p - b)`` per key, 0 for unknown keys.
+
+        ``b`` is ``c_bar`` (``baseline="all"``) or the behaviour baseline (0 deltas while it is unset).
+        """
+        self.check_lookup()
+        keys = np.asarray(keys, dtype=np.uint64)
+        if self.config.baseline == "behaviour":
+            if self.memory.baseline is None:
+                return np.zeros(keys.shape[0])
+            return self.memory.deltas(keys, self.epsilon, baseline=self.memory.baseline)[0]
+        return self.memory.deltas(keys, self.epsilon)[0]
+
+    def _episode(self, x, rewards, values=None):
+        """Checked ``x`` and rewards, the keys of each stored order, the return, and the window values per order."""
         x = self._check_x(x)
         r = np.asarray(rewards, dtype=np.float64)
         if r.ndim != 1 or r.shape[0] != x.shape[0]:
             raise ValueError(f"rewards must have shape ({x.shape[0]},) to match x, got {r.shape}")
         _check_finite("rewards", r)
-        return r, pattern_keys(self.abstraction.cell_keys(x), self.order), math.fsum(r.tolist())
+        g = math.fsum(r.tolist())
+        if not math.isfinite(g):
+            raise ValueError(f"rewards sum to {g}, beyond the float range: scale the rewards down")
+        m = self.order
+        ks = range(1, m + 1) if self.config.backoff else (m,)
+        cells = self.abstraction.cell_keys(x)
+        keys = [pattern_keys(cells, k) for k in ks]
+        window_values = None
+        if values is not None:
+            v = np.asarray(values, dtype=np.float64)
+            if v.shape != r.shape:
+                raise ValueError(f"values must have shape {r.shape} (one per step), got {v.shape}")
+            _check_finite("values", v)
+            if self.config.prior:
+                raise ValueError("prior > 0 shrinks towards the mean return: it cannot be used with values (measure q)")
+            c = np.concatenate([[0.0], np.cumsum(v)])
+            window_values = [(c[k:] - c[:-k]) / k if v.shape[0] >= k else np.zeros(0) for k in ks]
+        return x, r, keys, g, window_values
 
-    @staticmethod
-    def _revision(r: np.ndarray, keys: np.ndarray, d: np.ndarray, found: np.ndarray, g: float) -> Revision:
-        deltas = np.zeros(r.shape[0])
-        deltas[: d.shape[0]] = d
-        return Revision(r + deltas, deltas, keys, found, g)
+    def _revise(self, r, keys, g, window_values, add: bool) -> Revision:
+        """SPEC sections 6 and 10: the deltas of one episode from the memory as it stands, then ADD/UPDATE."""
+        c = self.config
+        memory = self.memory
+        defined = memory.return_range > 0.0  # scores are undefined before two distinct returns
+        looked = memory.observe(keys, g, window_values, add=add)
+        t_len = r.shape[0]
+        # the window used at each step: the longest order in memory (back-off), else order m's
+        score = np.zeros(t_len)
+        found = np.zeros(t_len, bool)
+        base = np.zeros(t_len)  # c_bar of the order used
+        for sc, fd, c_bar in looked:
+            n = fd.shape[0]
+            score[:n] = np.where(fd, sc, score[:n])
+            base[:n] = np.where(fd, c_bar, base[:n])
+            found[:n] |= fd
+        deltas = np.zeros(t_len)
+        if defined and found.any():
+            if c.baseline == "all":
+                b = base
+            elif c.baseline == "episode":
+                b = score[found].mean()
+            else:
+                b = memory.baseline
+            if b is not None:
+                phi = np.where(found, score - b, 0.0)
+                if c.form == "additive":
+                    deltas = c.epsilon * phi
+                else:  # potential-based: epsilon * (gamma * Phi_{t+1} - Phi_t), Phi_T = 0
+                    deltas = c.epsilon * (c.gamma * np.append(phi[1:], 0.0) - phi)
+        rev = Revision(
+            revised=r + deltas,
+            deltas=deltas,
+            keys=keys[-1],
+            found=found if c.backoff else looked[-1][1],
+            episode_return=g,
+            orders=tuple(keys),
+            window_score=float(score[found].mean()) if defined and found.any() else None,
+        )
+        if add:
+            self._move_baseline(rev)
+        return rev
+
+    def _move_baseline(self, rev: Revision) -> None:
+        """The ``behaviour`` baseline after an episode (SPEC 10.3): its first mean score, then an EMA."""
+        if self.config.baseline != "behaviour" or rev.window_score is None:
+            return
+        b, beta = self.memory.baseline, self.config.baseline_rate
+        self.memory.baseline = rev.window_score if b is None else (1.0 - beta) * b + beta * rev.window_score
 
     def revise(self, x, rewards) -> Revision:
-        """Revise one finished episode with the current memory, without adding it to the memory."""
-        r, keys, g = self._episode(x, rewards)
-        d, found = self.memory.deltas(keys, self.epsilon)
-        return self._revision(r, keys, d, found, g)
+        """Revise one finished episode with the current memory, without adding it to the memory.
+
+        While an ``auto`` abstraction calibrates, the memory is empty and every delta is 0; use
+        :meth:`process` then (it keeps the episode for the calibration).
+        """
+        _, r, keys, g, _ = self._episode(x, rewards)
+        return self._revise(r, keys, g, None, add=False)
 
     def add(self, revision: Revision) -> None:
-        """Add an episode, as returned by :meth:`revise`, to the memory."""
-        self.memory.add_episode(revision.keys, revision.episode_return)
+        """Add an episode, as returned by :meth:`revise`, to the memory (and move the behaviour baseline)."""
+        if self.calibrating:
+            raise ValueError(
+                "the auto abstraction is calibrating: its episodes must be kept whole, so use process(x, rewards)"
+            )
+        orders = revision.orders or (revision.keys,)
+        self.memory.observe(list(orders), revision.episode_return)
+        self._move_baseline(revision)
+
+    @property
+    def calibrating(self) -> bool:
+        """Whether an ``auto`` abstraction is still collecting its calibration steps (deltas are 0)."""
+        return self._calibration_data is not None
+
+    def _calibrate_with(self, x, r, keys, g, values) -> Revision:
+        """Keep one episode for the calibration; at the end of the one that reaches the steps, calibrate.
+
+        Every delta is 0. The keys are those of the provisional grid (the given bounds), or, on the
+        episode that ends the calibration, those of the chosen abstraction.
+        """
+        data = self._calibration_data
+        data.append((x.copy(), r.copy(), None if values is None else np.array(values, dtype=np.float64)))
+        calibrated = None
+        if sum(d[0].shape[0] for d in data) >= self.config.calibration_steps:
+            calibrated = self._finish_calibration()
+        top = keys[-1] if calibrated is None else calibrated[-1]
+        t_len = r.shape[0]
+        found = np.zeros(t_len if self.config.backoff else top.shape[0], bool)
+        return Revision(r.copy(), np.zeros(t_len), top, found, g, orders=(top,), calibrated=calibrated)
+
+    def _finish_calibration(self) -> tuple[np.ndarray, ...]:
+        """SPEC 12.2-3: choose the abstraction, then build the memory by replaying the calibration episodes."""
+        c = self.config
+        data, self._calibration_data = self._calibration_data, None
+        low, high = np.asarray(c.low), np.asarray(c.high)
+        cal = calibrate([d[0] for d in data], low, high, c.grid, c.order, c.seed, c.target_hit_rate)
+        choice = cal.choice
+        self.abstraction = abstraction_for(low, high, c.grid, c.seed, choice.dim, (choice.low, choice.high))
+        self.calibration = cal
+        replayed = []
+        for x, r, v in data:  # their revisions are past: only the memory (and baseline) is built
+            _, rr, keys, g, wv = self._episode(x, r, v)
+            self._revise(rr, keys, g, wv, add=True)
+            replayed.append(keys[-1])
+        return tuple(replayed)
 
     def process(self, x, rewards, values=None) -> Revision:
         """Revise one finished episode with the memory as it stood before it, then add it.
@@ -271,18 +512,10 @@ class Necsa:
             concrete steps (each window adds the mean of ``values[t:t+m]``) instead of by the
             episode's return, normalised by the range of those window values.
         """
-        r, keys, g = self._episode(x, rewards)
-        window_values = None
-        if values is not None:
-            v = np.asarray(values, dtype=np.float64)
-            if v.shape != r.shape:
-                raise ValueError(f"values must have shape {r.shape} (one per step), got {v.shape}")
-            _check_finite("values", v)
-            m = self.order
-            c = np.concatenate([[0.0], np.cumsum(v)])
-            window_values = (c[m:] - c[:-m]) / m if v.shape[0] >= m else np.zeros(0)
-        d, found = self.memory.revise_and_add(keys, g, self.epsilon, values=window_values)
-        return self._revision(r, keys, d, found, g)
+        x, r, keys, g, window_values = self._episode(x, rewards, values)
+        if self.calibrating:
+            return self._calibrate_with(x, r, keys, g, values)
+        return self._revise(r, keys, g, window_values, add=True)
 
     def process_episode(self, x, rewards) -> np.ndarray:
         """Revised rewards ``(T,)`` of one finished episode; the episode is then added to the memory.
@@ -310,25 +543,34 @@ class Necsa:
             "g_min": st.g_min if math.isfinite(st.g_min) else None,
             "g_max": st.g_max if math.isfinite(st.g_max) else None,
             "n_episodes": st.n_episodes,
-            "main_size": st.main_size,
-            "sum_of_averages": st.sum_of_averages,
+            "return_sum": st.return_sum,
+            "baseline": st.baseline,
+            # one entry per table (order 1 first with back-off); arrays keys/sums/counts for the last
+            # table, keys_K/sums_K/counts_K for table K of the others
+            "tables": [
+                {"main_size": t.main_size, "sum_of_averages": t.sum_of_averages, "sum_of_weights": t.sum_of_weights}
+                for t in st.tables
+            ],
         }
-        arrays = {"meta": np.array(json.dumps(meta)), "keys": st.keys, "sums": st.sums, "counts": st.counts}
+        arrays: dict[str, np.ndarray] = {}
+        for i, t in enumerate(st.tables):
+            suffix = "" if i == len(st.tables) - 1 else f"_{i}"
+            arrays.update({f"keys{suffix}": t.keys, f"sums{suffix}": t.sums, f"counts{suffix}": t.counts})
         if self.abstraction.projection is not None:
             arrays["projection"] = self.abstraction.projection
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        meta["calibration"] = None if self.calibration is None else self.calibration.to_dict()
+        if self._calibration_data is not None:  # an auto abstraction still calibrating: its episodes so far
+            data = self._calibration_data
+            d = self.dim
+            arrays["calib_x"] = np.concatenate([e[0] for e in data]) if data else np.zeros((0, d))
+            arrays["calib_r"] = np.concatenate([e[1] for e in data]) if data else np.zeros(0)
+            arrays["calib_lengths"] = np.array([e[1].shape[0] for e in data], dtype=np.int64)
+            arrays["calib_has_values"] = np.array([e[2] is not None for e in data], dtype=bool)
+            arrays["calib_values"] = np.concatenate(
+                [e[2] if e[2] is not None else np.zeros(e[1].shape[0]) for e in data]
+            ) if data else np.zeros(0)  # fmt: skip
+        arrays["meta"] = np.array(json.dumps(meta))
+        return atomic_savez(path, arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Necsa:
@@ -337,9 +579,46 @@ class Necsa:
         Raises ``ValueError`` for a file of another format version, a truncated or corrupt file.
         """
         meta, arrays = _read(Path(path))
-        core = cls.from_config_dict(meta["config"], projection=arrays.get("projection"))
-        core.memory = _memory_from(meta, arrays, path)
+        auto = meta["config"].get("projection_dim") == "auto"
+        core = cls.from_config_dict(meta["config"], projection=None if auto else arrays.get("projection"))
+        if auto:
+            core._restore_calibration(meta, arrays, path)
+        core.memory = _memory_from(meta, arrays, path, core.config)
         return core
+
+    def _restore_calibration(self, meta: dict, arrays: dict, path) -> None:
+        """The ``auto`` abstraction's state from a saved file: its choice, or the episodes kept so far."""
+        c = self.config
+        try:
+            if meta.get("calibration") is not None:
+                cal = Calibration.from_dict(meta["calibration"])
+                choice = cal.choice
+                proj = arrays.get("projection")
+                if (choice.dim is None) != (proj is None) or (proj is not None and proj.shape != (c.dim, choice.dim)):
+                    raise ValueError("the projection matrix does not fit the calibration's choice")
+                low, high = np.asarray(c.low), np.asarray(c.high)
+                if choice.dim is None:
+                    abstraction = GridAbstraction(low, high, c.grid)
+                else:
+                    abstraction = GridAbstraction(low, high, c.grid, choice.dim, c.seed, projection=proj,
+                                                  grid_bounds=(choice.low, choice.high))  # fmt: skip
+                self.abstraction, self.calibration, self._calibration_data = abstraction, cal, None
+                return
+            lengths = arrays["calib_lengths"]
+            x, r = arrays["calib_x"], arrays["calib_r"]
+            has_v, v = arrays["calib_has_values"], arrays["calib_values"]
+            if (lengths.ndim != 1 or (lengths < 0).any() or x.ndim != 2 or x.shape != (int(lengths.sum()), c.dim)
+                    or r.shape != (x.shape[0],) or v.shape != r.shape or has_v.shape != lengths.shape):  # fmt: skip
+                raise ValueError("the calibration arrays do not fit together")
+            if not (np.isfinite(x).all() and np.isfinite(r).all() and np.isfinite(v).all()):
+                raise ValueError("the calibration arrays hold non-finite values")
+            edges = np.concatenate([[0], np.cumsum(lengths)])
+            self._calibration_data = [
+                (x[a:b].copy(), r[a:b].copy(), v[a:b].copy() if hv else None)
+                for a, b, hv in zip(edges[:-1], edges[1:], has_v, strict=True)
+            ]
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{path}: corrupt auto-abstraction state ({e})") from None
 
     @classmethod
     def from_config_dict(cls, config: dict, projection: np.ndarray | None = None) -> Necsa:
@@ -355,18 +634,29 @@ class Necsa:
         keys mean nothing otherwise); ``epsilon`` may differ. On any error nothing changes.
         """
         meta, arrays = _read(Path(path))
-        saved = dict(meta["config"])
+        try:
+            saved = NecsaConfig(**meta["config"]).to_dict()  # a version-1 file: the settings' defaults
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: saved config is not a NECSA config: {e}") from None
         mine = self.config.to_dict()
-        saved.pop("epsilon", None)
-        mine.pop("epsilon")
+        for k in _REVISION_ONLY:  # these change the revision, not what the memory holds
+            saved.pop(k, None)
+            mine.pop(k)
         if saved != mine:
             diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
             raise ValueError(f"{path}: saved memory was made with other settings ({', '.join(diff)} differ)")
+        if self.config.projection_dim == "auto":  # the abstraction is part of what was saved: take it too
+            other = Necsa.from_config_dict(self.config.to_dict())
+            other._restore_calibration(meta, arrays, path)
+            memory = _memory_from(meta, arrays, path, self.config)
+            self.abstraction, self.calibration = other.abstraction, other.calibration
+            self._calibration_data, self.memory = other._calibration_data, memory
+            return
         proj = arrays.get("projection")
         mine_p = self.abstraction.projection
         if (proj is None) != (mine_p is None) or (proj is not None and not np.array_equal(proj, mine_p)):
             raise ValueError(f"{path}: saved memory was made with another projection matrix")
-        self.memory = _memory_from(meta, arrays, path)
+        self.memory = _memory_from(meta, arrays, path, self.config)
 
     def __repr__(self) -> str:
         c = self.config
@@ -404,20 +694,42 @@ def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, arrays
 
 
-def _memory_from(meta: dict, arrays: dict, path) -> EpisodicMemory:
+def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> EpisodicMemory:
     g_min = meta.get("g_min")
     g_max = meta.get("g_max")
-    state = MemoryState(
-        keys=arrays["keys"],
-        sums=arrays["sums"],
-        counts=arrays["counts"],
-        main_size=int(meta.get("main_size", 0)),
-        sum_of_averages=float(meta.get("sum_of_averages", float("nan"))),
-        g_min=math.inf if g_min is None else g_min,
-        g_max=-math.inf if g_max is None else g_max,
-        n_episodes=int(meta.get("n_episodes", 0)),
-    )
+    # version 1 kept one table's running sum at the top level
+    tables_meta = meta.get("tables") or [{"main_size": meta.get("main_size", 0),
+                                          "sum_of_averages": meta.get("sum_of_averages", float("nan"))}]  # fmt: skip
     try:
-        return EpisodicMemory.from_state(state)
+        tables = []
+        for i, t in enumerate(tables_meta):
+            suffix = "" if i == len(tables_meta) - 1 else f"_{i}"
+            tables.append(
+                TableState(
+                    keys=arrays[f"keys{suffix}"],
+                    sums=arrays[f"sums{suffix}"],
+                    counts=arrays[f"counts{suffix}"],
+                    main_size=int(t["main_size"]),
+                    sum_of_averages=float(t["sum_of_averages"]),
+                    sum_of_weights=float(t.get("sum_of_weights", 0.0)),
+                )
+            )
+        baseline = meta.get("baseline")
+        state = MemoryState(
+            tables=tuple(tables),
+            g_min=math.inf if g_min is None else float(g_min),
+            g_max=-math.inf if g_max is None else float(g_max),
+            n_episodes=int(meta.get("n_episodes", 0)),
+            return_sum=float(meta.get("return_sum", 0.0)),
+            baseline=None if baseline is None else float(baseline),
+        )
+        want = config.order if config.backoff else 1
+        if len(tables) != want:
+            raise ValueError(
+                f"the file holds {len(tables)} pattern tables, its settings need {want}: the file is corrupt"
+            )
+        return EpisodicMemory.from_state(state, prior=config.prior)
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"{path}: corrupt NECSA file (missing or malformed {e})") from None
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None

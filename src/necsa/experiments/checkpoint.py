@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from necsa.io import synced_write
+
 __all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "CHECKPOINT_VERSION"]
 
 CHECKPOINT_VERSION = 1
@@ -164,20 +166,6 @@ def set_global_rng_state(state: dict[str, Any]) -> None:
 
 
 # ----------------------------------------------------------------------------------------- files
-def fsync_write(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def savez_synced(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    with open(path, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def write_checkpoint_dir(run_dir: Path, step: int, write) -> Path:
     """Atomically create ``RUN/checkpoints/step-NNNNNNNNN``: ``write(tmp)`` fills a temporary
     directory, which is then renamed; earlier checkpoints and leftovers of killed writes go."""
@@ -248,7 +236,7 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
         arrays["last_obs"] = np.asarray(model._last_obs)
         if model._last_original_obs is not None:
             arrays["last_original_obs"] = np.asarray(model._last_original_obs)
-        savez_synced(tmp / "buffer.npz", arrays)
+        synced_write(tmp / "buffer.npz", lambda f: np.savez(f, **arrays))
         if core is not None:
             core.save(tmp / "necsa_memory.npz")
         state = {
@@ -266,7 +254,7 @@ def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, 
             "algo": {k: getattr(model, k) for k in ("_n_calls", "exploration_rate") if hasattr(model, k)},
             "run": extra,
         }
-        fsync_write(tmp / "state.json", json.dumps(state).encode())
+        synced_write(tmp / "state.json", json.dumps(state))
 
     return write_checkpoint_dir(run_dir, step, write)
 

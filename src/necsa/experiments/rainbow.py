@@ -23,10 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import (
-    fsync_write,
     global_rng_state,
-    savez_synced,
     set_global_rng_state,
     write_checkpoint_dir,
 )
@@ -45,6 +44,7 @@ from necsa.experiments.train import (
     make_env,
     new_run_state,
 )
+from necsa.io import synced_write
 
 __all__ = ["run_rainbow"]
 
@@ -138,7 +138,7 @@ def _save(run_dir: Path, step: int, algorithm, buffer, core, extra: dict) -> Non
         arrays["weight"] = buffer.weight._value
         if hasattr(buffer, "raw_rew"):
             arrays["raw_rew"] = buffer.raw_rew
-        savez_synced(tmp / "buffer.npz", arrays)
+        synced_write(tmp / "buffer.npz", lambda f: np.savez(f, **arrays))
         if core is not None:
             core.save(tmp / "necsa_memory.npz")
         state = {
@@ -151,7 +151,7 @@ def _save(run_dir: Path, step: int, algorithm, buffer, core, extra: dict) -> Non
             "rng": global_rng_state(),
             "run": extra,
         }
-        fsync_write(tmp / "state.json", json.dumps(state).encode())
+        synced_write(tmp / "state.json", json.dumps(state))
 
     write_checkpoint_dir(run_dir, step, write)
 
@@ -249,10 +249,7 @@ def run_rainbow(config: TrainConfig, resume: bool) -> Path:
                     writer.add_scalar("necsa/hit_rate", rec.hit_rate, row["step"])
             else:
                 for g, length in zip(stats.returns, stats.lens, strict=True):
-                    episode_log.write(
-                        dict(step=step, raw_return=float(g), revised_return=float(g), length=int(length), patterns=0,
-                             mean_score=0.0, hit_rate=0.0, mean_abs_delta=0.0)
-                    )  # fmt: skip
+                    episode_log.write(dict(dataclasses.asdict(EpisodeRecord.plain(g, length)), step=step))
             if step // config.eval_every > before // config.eval_every:
                 evaluate(step // config.eval_every * config.eval_every)
             bar.update(n)

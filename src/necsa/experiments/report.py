@@ -37,6 +37,7 @@ import numpy as np
 
 from necsa.experiments.atari import is_atari
 from necsa.experiments.train import NECSA_ONLY
+from necsa.io import atomic_write
 
 __all__ = ["Run", "load_runs", "method_labels", "summarize", "write_report", "TD3_REFERENCE"]
 
@@ -70,6 +71,7 @@ class Run:
     random_return: float  # mean return of the episodes before learning starts (nan if none)
     finished: bool
     label: str = ""
+    diagnostics: dict[str, float] = field(default_factory=dict)  # what NECSA did once learning started
 
     @property
     def env(self) -> str:
@@ -86,6 +88,43 @@ class Run:
         if not self.steps.size or self.steps[-1] < budget:
             return math.nan
         return float(self.returns[np.searchsorted(self.steps, budget, side="right") - 1])
+
+
+DIAGNOSTICS = {  # name -> what it is, for the report's table
+    "hit_rate": "hit rate (windows found in memory, per step)",
+    "mean_delta": "mean delta per step",
+    "positive_fraction": "positive deltas (of the changed rewards)",
+    "abs_delta_to_reward": "mean abs(delta) / mean abs(reward)",
+}
+
+
+def episode_diagnostics(rows: list[dict[str, str]]) -> dict[str, float]:
+    """What NECSA did over a run's logged episodes (``episodes.csv`` rows), weighting episodes by length.
+
+    ``mean_delta`` is the mean signed reward change per step, ``abs_delta_to_reward`` the mean
+    |delta| per step over the mean |raw reward| per step (how much of the reward the revision is).
+    Runs logged before ``positive_fraction`` existed give ``nan`` for it.
+    """
+    if not rows:
+        return {}
+    length = np.array([float(r["length"]) for r in rows])
+    raw = np.array([float(r["raw_return"]) for r in rows])
+    revised = np.array([float(r["revised_return"]) for r in rows])
+    steps = length.sum()
+    if steps == 0:
+        return {}
+    mad = np.array([float(r["mean_abs_delta"]) for r in rows])
+    out = {
+        "hit_rate": float((np.array([float(r["hit_rate"]) for r in rows]) * length).sum() / steps),
+        "mean_delta": float((revised - raw).sum() / steps),
+        "abs_delta_to_reward": float((mad * length).sum() / max(np.abs(raw).sum(), 1e-12)),
+        "positive_fraction": math.nan,
+    }
+    if "positive_fraction" in rows[0]:
+        out["positive_fraction"] = float(
+            (np.array([float(r["positive_fraction"]) for r in rows]) * length).sum() / steps
+        )
+    return out
 
 
 def _read_csv(path: Path) -> list[dict[str, str]]:
@@ -124,10 +163,14 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
             continue
         config = _recorded_config(d)
         random_return = math.nan
+        diagnostics: dict[str, float] = {}
         if (d / "episodes.csv").exists():
             starts = int(config.get("learning_starts", 0))
-            g = [float(r["raw_return"]) for r in _read_csv(d / "episodes.csv") if int(r["step"]) <= starts]
+            episodes = _read_csv(d / "episodes.csv")
+            g = [float(r["raw_return"]) for r in episodes if int(r["step"]) <= starts]
             random_return = float(np.mean(g)) if g else math.nan
+            if config.get("necsa", True):
+                diagnostics = episode_diagnostics([r for r in episodes if int(r["step"]) > starts])
         runs.append(
             Run(
                 path=d,
@@ -136,6 +179,7 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
                 returns=np.array([float(r["mean"]) for r in rows]),
                 random_return=random_return,
                 finished=finished,
+                diagnostics=diagnostics,
             )
         )
     if not runs:
@@ -277,10 +321,40 @@ def parse_budgets(text: str | None) -> list[int]:
 
 
 # ----------------------------------------------------------------------------------------- writing
-def _pm(s: dict[str, float]) -> str:
+def _pm(s: dict[str, float], digits: int = 1) -> str:
     if not s["n"]:
         return "n/a"
-    return f"{s['mean']:.1f} +- {s['std']:.1f}"
+    return f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
+
+
+def _aggregates_markdown(agg: dict, scores: dict[str, np.ndarray], what: str, tasks: list[str]) -> str:
+    md = [f"\n## Aggregates over {', '.join(tasks)} ({what})\n"]
+    few = min(a["runs_per_task"] for a in agg.values() if isinstance(a, dict) and "runs_per_task" in a)
+    if few < 3:
+        md.append(f"\n{few} run(s) per task and method: the intervals below say little.\n\n")
+    md.append("| method | runs per task | IQM [95% CI] | mean [95% CI] |\n|---|---|---|---|\n")
+    for m in sorted(scores):
+        a = agg[m]
+        md.append(
+            f"| {m} | {a['runs_per_task']} | {a['iqm']:.3f} [{a['iqm_ci'][0]:.3f}, {a['iqm_ci'][1]:.3f}] | "
+            f"{a['mean']:.3f} [{a['mean_ci'][0]:.3f}, {a['mean_ci'][1]:.3f}] |\n"
+        )
+    for k, v in agg.get("probability_of_improvement", {}).items():
+        md.append(f"\nP({k}) = {v['p']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]\n")
+    return "".join(md)
+
+
+def diagnostics_table(runs: list[Run]) -> list[dict[str, Any]]:
+    """Per task and NECSA method, the mean +- std over seeds of each run's :func:`episode_diagnostics`."""
+    rows = []
+    for (env, method), group in _groups(runs).items():
+        if not any(r.diagnostics for r in group):
+            continue
+        row: dict[str, Any] = {"env": env, "method": method}
+        for k in DIAGNOSTICS:
+            row[k] = _stat([r.diagnostics.get(k, math.nan) for r in group])
+        rows.append(row)
+    return rows
 
 
 def markdown_table(cells: list[Cell], at: list[int]) -> str:
@@ -292,12 +366,6 @@ def markdown_table(cells: list[Cell], at: list[int]) -> str:
         row += [_pm(c.at[_budget(b)]) for b in at] + [_pm(c.auc)]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _bootstrap_band(curves: np.ndarray, reps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -359,8 +427,16 @@ def _task(env: str) -> str:
     return env.split("/")[-1].split("-")[0]
 
 
-def normalized_scores(runs: list[Run], normalize: str = "anchors") -> tuple[dict[str, np.ndarray], list[str], dict]:
-    """Per method a (runs, tasks) matrix of normalised final returns, on the tasks every method has.
+SCORES = {"final": Run.final, "auc": lambda r: float(r.returns.mean())}  # what is normalised and aggregated
+
+
+def normalized_scores(
+    runs: list[Run], normalize: str = "anchors", score: str = "final"
+) -> tuple[dict[str, np.ndarray], list[str], dict]:
+    """Per method a (runs, tasks) matrix of normalised scores, on the tasks every method has.
+
+    ``score``: ``final`` (the final return, mean of the last 3 evaluations) or ``auc`` (the mean
+    over the learning curve). The reference is always the baseline's (or the anchor's) final return.
 
     Each method gets the same number of runs per task (the smallest, seeds in order), as rliable needs.
     Tasks that cannot be normalised (no reference) are left out; ``refs[task]["skipped"]`` says why.
@@ -397,7 +473,7 @@ def normalized_scores(runs: list[Run], normalize: str = "anchors") -> tuple[dict
     for m in methods:
         cols = []
         for e in tasks:
-            g = np.array([r.final() for r in groups[(e, m)][:n]])
+            g = np.array([SCORES[score](r) for r in groups[(e, m)][:n]])
             cols.append((g - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
         scores[m] = np.stack(cols, axis=1)
     return scores, tasks, refs
@@ -606,6 +682,9 @@ def write_report(
     agg = aggregates(scores, reps=reps) if scores else {}
     if scores:
         figures += plot_aggregates(scores, agg, out, reps=reps)
+    auc_scores, _, _ = normalized_scores(runs, normalize, score="auc")
+    agg_auc = aggregates(auc_scores, reps=reps) if auc_scores else {}
+    diag = diagnostics_table(runs)
     abl = ablations(runs)
     figures += plot_ablations(abl, runs, out)
     density = visit_density(runs)
@@ -618,27 +697,25 @@ def write_report(
         "table": [c.__dict__ for c in cells],
         "normalization": {"method": normalize, "tasks": tasks, "per_task": refs},
         "aggregates": agg,
+        "aggregates_mean_over_curve": agg_auc,
+        "diagnostics": diag,
         "ablations": abl,
         "visit_density": density,
         "figures": [p.name for p in figures],
     }
-    _atomic_write(out / "report.json", json.dumps(report, indent=2))
+    atomic_write(out / "report.json", json.dumps(report, indent=2))
     md = [f"# NECSA report: {root}\n\n", f"{len(runs)} runs. Returns are evaluation returns (mean over episodes).\n\n"]
     md.append(markdown_table(cells, at))
-    if agg:
-        md.append(f"\n## Aggregates over {', '.join(tasks)} (normalised final return, {normalize})\n")
-        few = min(a["runs_per_task"] for a in agg.values() if isinstance(a, dict) and "runs_per_task" in a)
-        if few < 3:
-            md.append(f"\n{few} run(s) per task and method: the intervals below say little.\n\n")
-        md.append("| method | runs per task | IQM [95% CI] | mean [95% CI] |\n|---|---|---|---|\n")
-        for m in sorted(scores):
-            a = agg[m]
-            md.append(
-                f"| {m} | {a['runs_per_task']} | {a['iqm']:.3f} [{a['iqm_ci'][0]:.3f}, {a['iqm_ci'][1]:.3f}] | "
-                f"{a['mean']:.3f} [{a['mean_ci'][0]:.3f}, {a['mean_ci'][1]:.3f}] |\n"
-            )
-        for k, v in agg.get("probability_of_improvement", {}).items():
-            md.append(f"\nP({k}) = {v['p']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]\n")
+    for name, a, sc in (("final return", agg, scores), ("mean over the curve", agg_auc, auc_scores)):
+        if a:
+            md.append(_aggregates_markdown(a, sc, f"normalised {name}, {normalize}", tasks))
+    if diag:
+        md.append(
+            "\n## What NECSA did (episodes after learning starts, length-weighted, mean +- std over seeds)\n\n"
+            "| task | method | " + " | ".join(DIAGNOSTICS.values()) + " |\n|---|---|" + "---|" * len(DIAGNOSTICS) + "\n"
+        )
+        for d in diag:
+            md.append(f"| {d['env']} | {d['method']} | " + " | ".join(_pm(d[k], 3) for k in DIAGNOSTICS) + " |\n")
     if density:
         md.append(
             "\n## Pattern visit density\n\n| task | order | runs | patterns | visited once |\n|---|---|---|---|---|\n"
@@ -646,5 +723,5 @@ def write_report(
         for d in density:
             md.append(f"| {d['env']} | {d['order']} | {d['runs']} | {d['patterns']:.0f} | {d['visited_once']:.0f} |\n")
     md.append("\n" + "\n".join(f"![{p.stem}]({p.name})" for p in figures) + "\n")
-    _atomic_write(out / "report.md", "".join(md))
+    atomic_write(out / "report.md", "".join(md))
     return report

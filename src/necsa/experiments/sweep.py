@@ -113,6 +113,8 @@ def _typed(name: str, type_: str, text: str) -> Any:
             return tuple(int(v) for v in text.lower().split("x"))
         if text.lower() == "none" and "None" in type_:
             return None
+        if type_.startswith("int") and "str" in type_:  # an integer or a word (projection_dim=auto)
+            return int(text) if text.lstrip("-").isdigit() else text
         if type_.startswith("int"):
             return int(text)
         if type_.startswith("float"):

@@ -25,8 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from necsa import Necsa, __version__
+from necsa.adapters.record import EpisodeRecord
+from necsa.core.necsa import BASELINES, FORMS
 from necsa.experiments.atari import is_atari, make_atari_env
 from necsa.experiments.presets import get_preset
+from necsa.io import atomic_write
 
 __all__ = ["NECSA_ONLY", "TrainConfig", "train", "resume", "build_core", "load_config", "parse_score_range"]
 
@@ -34,6 +37,7 @@ __all__ = ["NECSA_ONLY", "TrainConfig", "train", "resume", "build_core", "load_c
 # report does not tell baseline runs apart by them
 NECSA_ONLY = (
     "preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure", "score_range",
+    "baseline", "baseline_rate", "form", "backoff", "prior", "target_hit_rate", "calibration_steps",
 )  # fmt: skip
 
 # settings that may change when a run is resumed (they do not change what is computed)
@@ -67,6 +71,8 @@ EPISODE_COLUMNS = [
     "mean_score",
     "hit_rate",
     "mean_abs_delta",
+    "mean_delta",
+    "positive_fraction",
 ]
 
 
@@ -92,9 +98,16 @@ class TrainConfig:
     mode: str | None = None
     revision: str = "episode"
     measure: str = "returns"
-    projection_dim: int | None = None
+    projection_dim: int | str | None = None  # an integer, "auto" (SPEC 12) or None (the preset's)
+    target_hit_rate: float = 0.2  # SPEC 12, with projection_dim "auto"
+    calibration_steps: int | None = None  # SPEC 12; None: the backbone's random start steps
     bounds: float | None = None
     score_range: str | None = None  # "seen" or "LO,HI"; None: the preset's (SPEC 8)
+    baseline: str = "all"  # SPEC 10.3: all, behaviour or episode
+    baseline_rate: float = 0.05
+    form: str = "additive"  # SPEC 10.5: additive or potential (gamma: the backbone's discount)
+    backoff: bool = False  # SPEC 10.1
+    prior: float = 0.0  # SPEC 10.2: n0
     eval_every: int = 5000
     eval_episodes: int = 10
     learning_starts: int | None = None
@@ -126,6 +139,10 @@ class TrainConfig:
             values["score_range"] = "seen" if sr is None else f"{sr[0]:g},{sr[1]:g}"
         keep = {k: v for k, v in values.items() if getattr(self, k) is None or k == "score_range"}
         out = dataclasses.replace(self, **keep)
+        if out.projection_dim == "auto" and out.calibration_steps is None:  # calibrate on the random warm-up
+            if not out.learning_starts:
+                raise ValueError("--projection-dim auto calibrates on the random start steps: give --calibration-steps")
+            out.calibration_steps = out.learning_starts
         out.validate()
         return out
 
@@ -178,6 +195,34 @@ class TrainConfig:
             raise ValueError(f"--bounds must be a positive number (observations in [-B, B]), got {self.bounds}")
         if self.score_range is not None:
             parse_score_range(self.score_range)
+        pd = self.projection_dim
+        if pd is not None and pd != "auto" and (isinstance(pd, bool) or not isinstance(pd, int) or pd < 1):
+            raise ValueError(f"--projection-dim must be an integer >= 1 or auto, got {pd!r}")
+        if not (isinstance(self.target_hit_rate, int | float) and 0 < self.target_hit_rate <= 1):
+            raise ValueError(f"--target-hit-rate must be in (0, 1], got {self.target_hit_rate!r}")
+        if self.calibration_steps is not None and (
+            isinstance(self.calibration_steps, bool) or not isinstance(self.calibration_steps, int)
+            or self.calibration_steps < 1
+        ):  # fmt: skip
+            raise ValueError(f"--calibration-steps must be an integer >= 1, got {self.calibration_steps!r}")
+        if self.baseline not in BASELINES:
+            raise ValueError(f"--baseline must be one of {', '.join(BASELINES)}, got {self.baseline!r}")
+        if self.form not in FORMS:
+            raise ValueError(f"--form must be one of {', '.join(FORMS)}, got {self.form!r}")
+        if not (isinstance(self.baseline_rate, int | float) and 0 < self.baseline_rate <= 1):
+            raise ValueError(f"--baseline-rate must be in (0, 1], got {self.baseline_rate!r}")
+        if not (isinstance(self.prior, int | float) and math.isfinite(self.prior) and self.prior >= 0):
+            raise ValueError(f"--prior must be a finite number >= 0, got {self.prior!r}")
+        if self.revision == "sample":
+            for bad, flag in ((self.baseline == "episode", "--baseline episode"), (self.form == "potential",
+                              "--form potential"), (self.backoff, "--backoff")):  # fmt: skip
+                if bad:
+                    raise ValueError(
+                        f"{flag} needs the whole episode when rewards are revised, which --revision sample "
+                        "does not have: use --revision episode"
+                    )
+        if self.measure == "q" and self.prior:
+            raise ValueError("--prior shrinks towards the mean episode return: it cannot be used with --measure q")
         get_preset(self.env, self.preset)  # unknown preset names fail here
 
     @property
@@ -229,7 +274,10 @@ def build_core(config: TrainConfig, env) -> Necsa:
     else:
         score_range = preset.score_range if preset else None
     settings = dict(grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed,
-                    score_range=score_range)  # fmt: skip
+                    score_range=score_range, baseline=config.baseline, baseline_rate=config.baseline_rate,
+                    form=config.form, gamma=config.gamma, backoff=config.backoff, prior=config.prior,
+                    target_hit_rate=config.target_hit_rate,
+                    calibration_steps=config.calibration_steps or 10_000)  # fmt: skip
     if config.mode == "hidden":  # HiddenFeatures: 64 values in [0, 1]
         return Necsa(np.zeros(HIDDEN_FEATURES), np.ones(HIDDEN_FEATURES), **settings)
     obs_space, act_space = env.observation_space, env.action_space
@@ -348,10 +396,7 @@ def _truncate_csv(path: Path, rows: int) -> None:
     if path.exists():
         with path.open(newline="") as f:
             lines = f.readlines()
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        f.write("".join(lines[: rows + 1]))
-    os.replace(tmp, path)
+    atomic_write(path, "".join(lines[: rows + 1]))
 
 
 def _count_rows(path: Path) -> int:
@@ -447,10 +492,22 @@ def _start_run(config: TrainConfig, core: Necsa | None, resume: bool) -> tuple[P
         record = dataclasses.asdict(config)
         record["necsa_core"] = core.config.to_dict() if core else None
         record["versions"] = _versions()
-        (run_dir / "config.json").write_text(json.dumps(record, indent=2))
+        atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
         for name in ("eval.csv", "episodes.csv"):
             (run_dir / name).unlink(missing_ok=True)
     return run_dir, checkpoint
+
+
+def record_calibration(run_dir: Path, core: Necsa | None, state: dict) -> None:
+    """Once an ``auto`` abstraction has chosen (SPEC 12): ``config.json`` gains ``calibration``, the log a line."""
+    if core is None or core.calibration is None or state.get("calibration_recorded"):
+        return
+    path = run_dir / "config.json"
+    record = json.loads(path.read_text())
+    record["calibration"] = core.calibration.to_dict()
+    atomic_write(path, json.dumps(record, indent=2))
+    print(f"{run_dir.name}: auto abstraction: {core.calibration.reason}", flush=True)
+    state["calibration_recorded"] = True
 
 
 def new_run_state() -> dict:
@@ -463,6 +520,7 @@ def new_run_state() -> dict:
         "checkpoint_step": 0,
         "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
         "open_length": [0],
+        "calibration_recorded": False,
     }
 
 
@@ -494,9 +552,7 @@ def _finish_run(run_dir: Path, config: TrainConfig, state: dict, t0: float, core
         "patterns": len(core.memory) if core else 0,
         "resumed_at": state["resumed_at"],
     }
-    tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, run_dir / "summary.json")
+    atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
     shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
     return run_dir
 
@@ -576,6 +632,7 @@ def _run(config: TrainConfig, resume: bool) -> Path:
                     self.logger.record("necsa/patterns", rec.patterns)
                     self.logger.record("necsa/hit_rate", rec.hit_rate)
                     self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
+            record_calibration(run_dir, core, state)
             extra = checkpoint_due(config, state, step, t0)
             if extra is not None:
                 save_checkpoint(run_dir, self.model, env, eval_env, core, extra)
@@ -588,11 +645,8 @@ def _run(config: TrainConfig, resume: bool) -> Path:
                     state["open_return"][i] += float(r)
                     state["open_length"][i] += 1
                     if done:
-                        g = state["open_return"][i]
-                        episode_log.write(
-                            dict(step=step, raw_return=g, revised_return=g, length=state["open_length"][i],
-                                 patterns=0, mean_score=0.0, hit_rate=0.0, mean_abs_delta=0.0)
-                        )  # fmt: skip
+                        rec = EpisodeRecord.plain(state["open_return"][i], state["open_length"][i], env=i)
+                        episode_log.write(dict(dataclasses.asdict(rec), step=step))
                         state["open_return"][i], state["open_length"][i] = 0.0, 0
             if step % config.eval_every == 0:
                 evaluate(step)
