@@ -227,6 +227,41 @@ def measure_variants(steps: int, seed: int = 0) -> list[dict]:
     return out
 
 
+def measure_auto(steps: int, calibration_steps: int = 10_000, seed: int = 0) -> dict:
+    """The auto abstraction (SPEC 12) on the Hopper-like traces: the calibration's time (choosing and
+    replaying, in the episode that ends it) and the time per step after it, beside the default core
+    on the same episodes."""
+    obs_dim, act_dim, obs_bound, act_high, length = 11, 3, 10.0, 1.0, 1000
+    low = np.concatenate([-obs_bound * np.ones(obs_dim), -act_high * np.ones(act_dim)])
+    auto = Necsa(low, -low, grid=5, order=3, projection_dim="auto", calibration_steps=calibration_steps, seed=seed)
+    plain = Necsa(low, -low, grid=5, order=3, seed=seed)
+    n_eps = steps // length
+    t_calib = t_after = t_plain_after = 0.0
+    after = 0
+    for x, r in traces(n_eps, length, obs_dim, act_dim, obs_bound / 4, act_high, seed):
+        was = auto.calibrating
+        t0 = time.perf_counter()
+        auto.process_episode(x, r)
+        dt = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        plain.process_episode(x, r)
+        dp = time.perf_counter() - t1
+        if was and not auto.calibrating:
+            t_calib = dt
+        elif not was:
+            t_after, t_plain_after, after = t_after + dt, t_plain_after + dp, after + x.shape[0]
+    cal = auto.calibration
+    return {
+        "calibration_steps": calibration_steps,
+        "calibration_seconds": t_calib,
+        "chosen_dim": cal.choice.dim,
+        "chosen_hit_rate": cal.choice.hit_rate,
+        "steps_after": after,
+        "us_per_step_after": t_after / max(after, 1) * 1e6,
+        "default_us_per_step_same_steps": t_plain_after / max(after, 1) * 1e6,
+    }
+
+
 def print_variants(rows: list[dict]) -> None:
     for v in rows:
         print(
@@ -234,6 +269,56 @@ def print_variants(rows: list[dict]) -> None:
             f"{v['bytes_per_pattern']:.1f} B per order-3 pattern ({v['memory_ratio']:.2f}x), "
             f"{v['patterns']} patterns ({v['patterns_all_orders']} in all orders)"
         )
+
+
+def measure_load(n_patterns: int = 5_000_000, repeats: int = 7, seed: int = 0) -> dict:
+    """``Necsa.load`` of a memory of ``n_patterns`` against a plain ``numpy.load`` of the same file's
+    arrays, alternating, the median of ``repeats`` of each (the machine's noise is large here)."""
+    import tempfile
+
+    rng = np.random.default_rng(seed)
+    core = Necsa(-np.ones(2), np.ones(2), grid=5, order=3)
+    for _ in range(n_patterns // 100_000):
+        core.memory.add_episode(rng.integers(0, 2**63, size=100_000).astype(np.uint64), float(rng.normal()))
+    with tempfile.TemporaryDirectory() as d:
+        path = core.save(Path(d) / "memory.npz")
+        t_load, t_np = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            Necsa.load(path)
+            t_load.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            with np.load(path, allow_pickle=False) as f:
+                {k: f[k] for k in f.files}
+            t_np.append(time.perf_counter() - t0)
+        size = path.stat().st_size
+    return {
+        "patterns": len(core.memory),
+        "file_bytes": size,
+        "load_seconds_median": float(np.median(t_load)),
+        "numpy_load_seconds_median": float(np.median(t_np)),
+        "ratio": float(np.median(t_load) / np.median(t_np)),
+        "load_seconds_min": float(np.min(t_load)),
+        "numpy_load_seconds_min": float(np.min(t_np)),
+        "ratio_of_minima": float(np.min(t_load) / np.min(t_np)),
+    }
+
+
+def print_auto(a: dict) -> None:
+    print(
+        f"auto abstraction: calibration on {a['calibration_steps']} steps took {a['calibration_seconds'] * 1e3:.0f} ms "
+        f"(chose {a['chosen_dim']}, hit rate {a['chosen_hit_rate']:.3f}); "
+        f"after it {a['us_per_step_after']:.3f} us/step "
+        f"against the default's {a['default_us_per_step_same_steps']:.3f} on the same {a['steps_after']} steps"
+    )
+
+
+def print_load(m: dict) -> None:
+    print(
+        f"Necsa.load of {m['patterns']} patterns ({m['file_bytes'] / 1e6:.0f} MB): {m['load_seconds_median']:.3f} s "
+        f"against numpy.load's {m['numpy_load_seconds_median']:.3f} s = {m['ratio']:.2f}x (medians; "
+        f"minima {m['load_seconds_min']:.3f} / {m['numpy_load_seconds_min']:.3f} s = {m['ratio_of_minima']:.2f}x)"
+    )
 
 
 def main() -> None:
@@ -244,12 +329,23 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/core.json"))
     ap.add_argument("--variants-steps", type=int, default=300_000, help="steps per setting of SPEC 8/10")
     ap.add_argument("--variants-only", action="store_true", help="measure only the settings (into --out)")
+    ap.add_argument("--load-only", action="store_true", help="measure only Necsa.load of 5M patterns (into --out)")
     args = ap.parse_args()
+    if args.load_only:
+        load = measure_load()
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "load": load}, indent=2))
+        print_load(load)
+        print(f"wrote {args.out}")
+        return
     if args.variants_only:
         rows = measure_variants(args.variants_steps)
+        auto = measure_auto(args.variants_steps)
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "variants": rows}, indent=2))
+        out = {"date": time.strftime("%Y-%m-%d"), "variants": rows, "auto_abstraction": auto}
+        args.out.write_text(json.dumps(out, indent=2))
         print_variants(rows)
+        print_auto(auto)
         print(f"wrote {args.out}")
         return
     results = {
@@ -262,6 +358,8 @@ def main() -> None:
         ],
         "one_million_patterns": memory_at_one_million(),
         "variants": measure_variants(args.variants_steps),
+        "auto_abstraction": measure_auto(args.variants_steps),
+        "load": measure_load(),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
@@ -280,6 +378,8 @@ def main() -> None:
         f"lookup of 256 keys {m['lookup_256_us']:.1f} us"
     )
     print_variants(results["variants"])
+    print_auto(results["auto_abstraction"])
+    print_load(results["load"])
     print(f"wrote {args.out}")
 
 

@@ -73,7 +73,7 @@ def episode_sets(draw):
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     episodes = []
     for _ in range(n_episodes):
-        t = draw(st.integers(0, 25))  # includes lengths below the order
+        t = draw(st.integers(1, 25))  # includes lengths below the order (an empty episode is refused)
         # coarse values (on and off the cell edges, inside and outside the bounds) repeat patterns
         span = high - low
         x = low + span * rng.integers(-2, 9, size=(t, dim)) / 6.0

@@ -133,9 +133,9 @@ def test_stream_bad_input():
         s.close(0)
     x = np.zeros((2, 3))
     x[1, 0] = np.nan
-    s.step(x, np.zeros(2), np.zeros(2, bool))
-    with pytest.raises(ValueError, match="env 1: x holds a non-finite value"):
-        s.close(1)
+    with pytest.raises(ValueError, match="env 1: x holds a non-finite value"):  # refused at once (atomic step)
+        s.step(x, np.zeros(2), np.zeros(2, bool))
+    assert s.lengths().tolist() == [0, 0]
     with pytest.raises(ValueError, match="n_envs"):
         make_core().stream(0)
 

@@ -96,14 +96,14 @@ class _Run:
             return
         bits = n.bit_length() - 1  # 2^bits <= n < 2^(bits + 1)
         shift = np.uint64(64 - bits)
-        sizes = np.bincount((self.keys >> shift).astype(np.intp), minlength=1 << bits)
+        sizes = np.bincount((self.keys >> shift).view(np.int64), minlength=1 << bits)  # top bits: a free view
         window = int(sizes.max())
         if window > _MAX_WINDOW:
             return
         self._shift = shift
         self._window = np.arange(window)
         self._dir = np.zeros(1 << bits, np.int32 if n < 2**31 else np.int64)
-        np.cumsum(sizes[:-1], out=self._dir[1:])
+        self._dir[1:] = np.cumsum(sizes[:-1])  # (an int32 out= array would take the slow casting path)
         # pad with copies of the last key so that every window stays inside the array; the keys
         # become a view of the padded array, so they are not stored twice
         self._padded = np.concatenate([self.keys, np.full(window, self.keys[-1])])
@@ -243,7 +243,7 @@ class _Table:
         )
 
     @classmethod
-    def from_state(cls, state: TableState) -> _Table:
+    def from_state(cls, state: TableState, copy: bool = True) -> _Table:
         keys = np.asarray(state.keys)
         sums = np.asarray(state.sums)
         counts = np.asarray(state.counts)
@@ -259,15 +259,18 @@ class _Table:
         for run in (keys[:k], keys[k:]):
             if run.shape[0] > 1 and not np.all(run[1:] > run[:-1]):
                 raise ValueError("memory keys are not strictly increasing: the file is corrupt")
-        if k and n > k and np.isin(keys[k:], keys[:k]).any():
-            raise ValueError("memory runs share keys: the file is corrupt")
+        if k and n > k:  # both runs are sorted: look the (small) recent run up in the main run
+            pos = np.minimum(np.searchsorted(keys[:k], keys[k:]), k - 1)
+            if (keys[:k][pos] == keys[k:]).any():
+                raise ValueError("memory runs share keys: the file is corrupt")
         if n and (counts.min() < 1 or not np.isfinite(sums).all()):
             raise ValueError("memory has counts below 1 or non-finite return sums: the file is corrupt")
         if not (math.isfinite(state.sum_of_averages) and math.isfinite(state.sum_of_weights)):
             raise ValueError("memory's running sums are not finite: the file is corrupt")
         t = cls()
-        t.main = _Run(keys[:k].copy(), sums[:k].copy(), counts[:k].copy(), indexed=True)
-        t.recent = _Run(keys[k:].copy(), sums[k:].copy(), counts[k:].copy())
+        own = (lambda a: a.copy()) if copy else (lambda a: a)
+        t.main = _Run(own(keys[:k]), own(sums[:k]), own(counts[:k]), indexed=True)
+        t.recent = _Run(own(keys[k:]), own(sums[k:]), own(counts[k:]))
         t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
         return t
 
@@ -332,7 +335,8 @@ class EpisodicMemory:
         span = self.return_range
         if n == 0 or span == 0.0:
             return 0.0
-        mean_a = table.sum_a / n if self.prior == 0.0 else (table.sum_a + self.prior * self.g_mean * table.sum_w) / n
+        # prior * sum_w (at most the number of patterns) first, so that the product cannot overflow
+        mean_a = table.sum_a / n if self.prior == 0.0 else (table.sum_a + self.prior * table.sum_w * self.g_mean) / n
         return min(1.0, max(0.0, (mean_a - self.g_min) / span))
 
     def _averages(self, s, c, found) -> np.ndarray:
@@ -454,9 +458,12 @@ class EpisodicMemory:
         )
 
     @classmethod
-    def from_state(cls, state: MemoryState, prior: float = 0.0) -> EpisodicMemory:
-        """Rebuild a memory from a snapshot, checking that it is consistent."""
-        tables = [_Table.from_state(t) for t in state.tables]
+    def from_state(cls, state: MemoryState, prior: float = 0.0, copy: bool = True) -> EpisodicMemory:
+        """Rebuild a memory from a snapshot, checking that it is consistent.
+
+        ``copy=False`` adopts the snapshot's arrays (they must not be used elsewhere afterwards).
+        """
+        tables = [_Table.from_state(t, copy) for t in state.tables]
         if not tables:
             raise ValueError("memory has no pattern table: the file is corrupt")
         if any(len(t) for t in tables) and not (state.g_min <= state.g_max):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,15 +29,33 @@ _READABLE_VERSIONS = (1, 2)
 _FORMAT_NAME = "necsa-core"
 
 
+# Largest magnitude of any value the core takes (x, bounds, rewards, returns, values, epsilon). Every sum
+# the memory keeps is at most 2^63 times such a value, so nothing it computes can overflow.
+LIMIT = 1e280
+_MAX_PRIOR = 1e12  # pseudo-occurrences
+
+
+def _as_floats(name: str, a) -> np.ndarray:
+    """``a`` as a float64 array, or a ValueError naming it (strings, objects, ragged lists...)."""
+    try:
+        return np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be an array of numbers: {e}") from None
+
+
 def _check_finite(name: str, a: np.ndarray) -> None:
-    """Raise a ValueError naming the first step (and dimension) holding NaN or inf."""
+    """Raise a ValueError naming the first step (and dimension) holding NaN, inf or a value beyond +-LIMIT."""
     bad = ~np.isfinite(a)
+    what = "a non-finite value"
+    if not bad.any():
+        bad = np.abs(a) > LIMIT
+        what = f"a value beyond +-{LIMIT:g} (scale it down)"
     if bad.any():
         where = np.argwhere(bad)[0]
         value = a[tuple(where)]
         if a.ndim == 1:
-            raise ValueError(f"{name} holds a non-finite value ({value}) at step {where[0]}")
-        raise ValueError(f"{name} holds a non-finite value ({value}) at step {where[0]}, dimension {where[1]}")
+            raise ValueError(f"{name} holds {what} ({value}) at step {where[0]}")
+        raise ValueError(f"{name} holds {what} ({value}) at step {where[0]}, dimension {where[1]}")
 
 
 def _real(name: str, v) -> float:
@@ -105,11 +122,11 @@ class NecsaConfig:
         if low.shape[0] == 0:
             raise ValueError("low and high are empty: give one bound per dimension of x")
         for name, b in (("low", low), ("high", high)):
-            bad = np.flatnonzero(~np.isfinite(b))
+            bad = np.flatnonzero(~np.isfinite(b) | (np.abs(b) > LIMIT))
             if bad.size:
                 raise ValueError(
                     f"{name}[{bad[0]}] is {b[bad[0]]}: every bound must be finite "
-                    "(give explicit bounds for unbounded dimensions)"
+                    f"and within +-{LIMIT:g} (give explicit bounds for unbounded dimensions)"
                 )
         bad = np.flatnonzero(low >= high)
         if bad.size:
@@ -119,8 +136,12 @@ class NecsaConfig:
             raise ValueError(f"grid must be an integer >= 2 (intervals per dimension), got {self.grid!r}")
         if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 1:
             raise ValueError(f"order must be an integer >= 1 (steps per pattern), got {self.order!r}")
-        if not math.isfinite(self.epsilon) or self.epsilon < 0:
-            raise ValueError(f"epsilon must be a finite number >= 0, got {self.epsilon!r}")
+        try:
+            eps = _real("epsilon", self.epsilon)
+        except ValueError:
+            eps = math.nan
+        if not 0 <= eps <= LIMIT:
+            raise ValueError(f"epsilon must be a finite number >= 0 (at most {LIMIT:g}), got {self.epsilon!r}")
         pd = self.projection_dim
         if pd is not None and pd != "auto" and (isinstance(pd, bool) or not isinstance(pd, int | np.integer) or pd < 1):
             raise ValueError(f"projection_dim must be None or an integer >= 1 (or 'auto'), got {pd!r}")
@@ -139,7 +160,7 @@ class NecsaConfig:
                 raise ValueError(
                     f"score_range must be None or a pair (lo, hi) of numbers, got {self.score_range!r}"
                 ) from None
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi and max(abs(lo), abs(hi)) <= LIMIT):
                 raise ValueError(f"score_range must be a pair (lo, hi) of finite numbers with lo < hi, got {lo}, {hi}")
             object.__setattr__(self, "score_range", (lo, hi))
         if self.baseline not in BASELINES:
@@ -155,8 +176,10 @@ class NecsaConfig:
         if not isinstance(self.backoff, bool | np.bool_):
             raise ValueError(f"backoff must be True or False, got {self.backoff!r}")
         prior = _real("prior", self.prior)
-        if prior < 0:
-            raise ValueError(f"prior must be a finite number >= 0 (pseudo-occurrences n0), got {prior!r}")
+        if not 0 <= prior <= _MAX_PRIOR:
+            raise ValueError(
+                f"prior must be a finite number >= 0 (pseudo-occurrences n0, at most {_MAX_PRIOR:g}), got {prior!r}"
+            )
         for name, v in (("baseline_rate", rate), ("gamma", gamma), ("prior", prior), ("backoff", bool(self.backoff))):
             object.__setattr__(self, name, v)
         object.__setattr__(self, "low", tuple(float(v) for v in low))
@@ -322,7 +345,7 @@ class Necsa:
 
     # ------------------------------------------------------------------ the method
     def _check_x(self, x) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
+        x = _as_floats("x", x)
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ValueError(
                 f"x must have shape (T, {self.dim}) (one row per step, {self.dim} values each), got {x.shape}"
@@ -373,20 +396,22 @@ class Necsa:
     def _episode(self, x, rewards, values=None):
         """Checked ``x`` and rewards, the keys of each stored order, the return, and the window values per order."""
         x = self._check_x(x)
-        r = np.asarray(rewards, dtype=np.float64)
+        r = _as_floats("rewards", rewards)
         if r.ndim != 1 or r.shape[0] != x.shape[0]:
             raise ValueError(f"rewards must have shape ({x.shape[0]},) to match x, got {r.shape}")
+        if r.shape[0] == 0:
+            raise ValueError("the episode is empty (T = 0): an episode needs at least one step")
         _check_finite("rewards", r)
         g = math.fsum(r.tolist())
-        if not math.isfinite(g):
-            raise ValueError(f"rewards sum to {g}, beyond the float range: scale the rewards down")
+        if abs(g) > LIMIT:
+            raise ValueError(f"the rewards sum to {g:g}, beyond +-{LIMIT:g}: scale the rewards down")
         m = self.order
         ks = range(1, m + 1) if self.config.backoff else (m,)
         cells = self.abstraction.cell_keys(x)
         keys = [pattern_keys(cells, k) for k in ks]
         window_values = None
         if values is not None:
-            v = np.asarray(values, dtype=np.float64)
+            v = _as_floats("values", values)
             if v.shape != r.shape:
                 raise ValueError(f"values must have shape {r.shape} (one per step), got {v.shape}")
             _check_finite("values", v)
@@ -672,14 +697,20 @@ def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
             arrays = {k: f[k] for k in f.files}
     except FileNotFoundError:
         raise
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
-        raise ValueError(f"{path}: not a readable NECSA file (truncated or corrupt?): {e}") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path} is a directory, not a NECSA file") from None
+    except Exception as e:  # zipfile, zlib, struct and numpy's format errors all mean a damaged file
+        raise ValueError(
+            f"{path}: not a readable NECSA file (truncated or corrupt?): {type(e).__name__}: {e}"
+        ) from None
     if "meta" not in arrays:
         raise ValueError(f"{path}: not a NECSA file (no metadata)")
     try:
         meta = json.loads(str(arrays.pop("meta")))
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: corrupt metadata: {e}") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise ValueError(f"{path}: corrupt metadata (no settings)")
     if meta.get("format") != _FORMAT_NAME:
         raise ValueError(f"{path}: not a NECSA core file (format {meta.get('format')!r})")
     if meta.get("version") not in _READABLE_VERSIONS:
@@ -728,7 +759,7 @@ def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> Episodi
             raise ValueError(
                 f"the file holds {len(tables)} pattern tables, its settings need {want}: the file is corrupt"
             )
-        return EpisodicMemory.from_state(state, prior=config.prior)
+        return EpisodicMemory.from_state(state, prior=config.prior, copy=False)  # the arrays were just read
     except (KeyError, TypeError) as e:
         raise ValueError(f"{path}: corrupt NECSA file (missing or malformed {e})") from None
     except ValueError as e:

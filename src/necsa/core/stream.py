@@ -6,11 +6,12 @@ abstraction, keys, revision and memory update run once per finished episode, bat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from necsa.core.necsa import Necsa, Revision
+from necsa.core.necsa import LIMIT, Necsa, Revision, _as_floats, _check_finite
 
 __all__ = ["EpisodeStream", "FinishedEpisode"]
 
@@ -76,14 +77,29 @@ class EpisodeStream:
         :param rewards: raw rewards of this step, shape ``(n_envs,)``.
         :param dones: termination *or* truncation, shape ``(n_envs,)``: both end a NECSA episode.
         """
-        x = np.asarray(x, dtype=np.float64)
-        r = np.asarray(rewards, dtype=np.float64).reshape(-1)
-        d = np.asarray(dones, dtype=bool).reshape(-1)
+        x = _as_floats("x", x)
+        r = _as_floats("rewards", rewards)
+        try:
+            d = np.asarray(dones).astype(bool)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"dones must be an array of booleans: {e}") from None
         n, dim = self.n_envs, self.core.dim
         if x.shape != (n, dim):
             raise ValueError(f"x must have shape ({n}, {dim}) (one row per env), got {x.shape}")
         if r.shape != (n,) or d.shape != (n,):
             raise ValueError(f"rewards and dones must have shape ({n},), got {r.shape} and {d.shape}")
+        # the step is atomic: every env's data is checked before any episode changes or is processed
+        for i in range(n):
+            try:
+                _check_finite("x", x[i : i + 1])
+                _check_finite("rewards", r[i : i + 1])
+            except ValueError as e:
+                raise ValueError(f"env {i}: {str(e).replace('at step 0, ', 'at ').replace(' at step 0', '')}") from None
+        for i in np.flatnonzero(d):
+            ep = self._episodes[i]
+            g = math.fsum([*ep.r[: ep.t].tolist(), float(r[i])])
+            if abs(g) > LIMIT:
+                raise ValueError(f"env {i}: the rewards sum to {g:g}, beyond +-{LIMIT:g}: scale the rewards down")
         for i, ep in enumerate(self._episodes):
             ep.append(x[i], r[i])
         return [self.close(int(i)) for i in np.flatnonzero(d)]
