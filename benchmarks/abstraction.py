@@ -96,12 +96,7 @@ def measure(task: str, steps: int, seed: int = 0) -> dict:
 
 def learning_check(env: str, steps: int, out: str, report: str, workers: int) -> int:
     """NECSA-TD3 (auto), NECSA-TD3 (preset) and TD3 side by side, then the report."""
-    import subprocess
-    import sys
-
-    def necsa(*a: str) -> int:
-        print("+ necsa " + " ".join(a), flush=True)
-        return subprocess.call([sys.executable, "-m", "necsa.cli", *a])
+    from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
 
     common = ["--env", env, "--algo", "td3", "--steps", str(steps), "--eval-every", "5000", "--seeds", "0"]
     common += ["--out", out, "--workers", str(workers)]

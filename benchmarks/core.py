@@ -190,6 +190,7 @@ VARIANTS = {
     "form=potential": {"form": "potential"},
     "backoff": {"backoff": True},
     "prior=1": {"prior": 1.0},
+    "capacity=100000": {"capacity": 100_000},  # SPEC 11: a third of the patterns the traces make
 }
 
 

@@ -19,15 +19,10 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
-
-def necsa(*args: str) -> int:
-    cmd = [sys.executable, "-m", "necsa.cli", *args]
-    print("+ necsa " + " ".join(args), flush=True)
-    return subprocess.call(cmd)
+from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
 
 
 def main() -> int:

@@ -25,18 +25,13 @@ The report (``report.md``, ``report.json``, PNGs) goes to ``--report``.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
+
+from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
 
 TASKS = ["Hopper-v5", "Walker2d-v5"]
 STAGE1 = ["baseline=behaviour", "baseline=episode", "form=potential", "backoff=on", "prior=1", "projection_dim=8"]
 BASES = {"authors": [], "seen": ["--set", "score_range=seen"]}
-
-
-def necsa(*args: str) -> int:
-    cmd = [sys.executable, "-m", "necsa.cli", *args]
-    print("+ necsa " + " ".join(args), flush=True)
-    return subprocess.call(cmd)
 
 
 def main() -> int:

@@ -25,12 +25,14 @@ class ReferenceNecsa:
         gamma=0.99,
         backoff=False,
         prior=0.0,
+        capacity=None,
     ):
         self.grid = grid
         self.order = order
         self.epsilon = epsilon
         self.baseline, self.baseline_rate, self.form, self.gamma = baseline, baseline_rate, form, gamma
-        self.backoff, self.prior = backoff, prior
+        self.backoff, self.prior, self.capacity = backoff, prior, capacity
+        self.last: dict[int, dict[tuple, int]] = {}  # order -> pattern -> index of the episode that last updated it
         self.projection = None if projection is None else [list(row) for row in projection]
         low, high = list(low), list(high)
         if self.projection is not None:
@@ -66,6 +68,15 @@ class ReferenceNecsa:
     def windows(self, xs) -> list[tuple]:
         cells = [self.cell(row) for row in xs]
         return [tuple(cells[t : t + self.order]) for t in range(len(cells) - self.order + 1)]
+
+    def key(self, pattern) -> int:
+        """The core's 64-bit key of a pattern (exact mixed-radix cells, chained): only for SPEC 11's tie-break."""
+        import numpy as np
+
+        from necsa.core.hashing import pattern_keys
+
+        cells = [sum(i * self.grid**d for d, i in enumerate(cell)) for cell in pattern]
+        return int(pattern_keys(np.array(cells, dtype=np.uint64), len(pattern))[0])
 
     def average(self, pattern, order=None) -> float:
         s, n = self.tables[order or self.order][pattern]
@@ -116,11 +127,20 @@ class ReferenceNecsa:
         self.g_min = min(self.g_min, g)
         self.g_max = max(self.g_max, g)
         self.returns.append(g)
+        episode = len(self.returns) - 1
         for k in self.orders:
+            last = self.last.setdefault(k, {})
             for t in range(n - k + 1):
                 entry = self.tables[k].setdefault(tuple(cells[t : t + k]), [0.0, 0])
                 entry[0] += g
                 entry[1] += 1
+                last[tuple(cells[t : t + k])] = episode
+            if self.capacity is not None and len(self.tables[k]) > self.capacity:
+                # SPEC 11: least recently updated first, then the smaller count, then the smaller key
+                order = sorted(self.tables[k], key=lambda p: (last[p], self.tables[k][p][1], self.key(p)))
+                for p in order[: len(self.tables[k]) - self.capacity]:
+                    del self.tables[k][p]
+                    del last[p]
         if self.baseline == "behaviour" and defined and found_scores:
             mean = sum(found_scores) / len(found_scores)
             self.b = mean if self.b is None else (1 - self.baseline_rate) * self.b + self.baseline_rate * mean

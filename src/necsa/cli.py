@@ -171,7 +171,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(c.out)
         print(f"{len(configs)} runs")
         return 0
-    workers = args.workers or spec.get("workers")
+    workers = args.workers if args.workers is not None else spec.get("workers")
     result = run_sweep(configs, workers=workers, ray_address=args.ray or spec.get("ray"), progress=not args.quiet)
     print(f"sweep {out}: {result}")
     for name in result.failed:
@@ -195,8 +195,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage is one --help away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="necsa", description="NECSA: Neural Episodic Control with State Abstraction")
+    p = _Parser(prog="necsa", description="NECSA: Neural Episodic Control with State Abstraction")
     p.add_argument("--version", action="version", version=f"necsa {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help=cmd_demo.__doc__, description=cmd_demo.__doc__)
@@ -256,6 +263,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--backoff", action="store_const", const=True, help="revise by the longest order 1..m in memory (SPEC 10)"
     )
     t.add_argument("--prior", type=float, help="n0 pseudo-occurrences at the mean return (SPEC 10; 0)")
+    t.add_argument(
+        "--memory-capacity",
+        dest="memory_capacity",
+        type=int,
+        help="keep at most this many patterns, least recently updated evicted (SPEC 11; default unbounded)",
+    )
     t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")
     t.add_argument("--eval-episodes", dest="eval_episodes", type=int, help="default 10")
     t.add_argument(
@@ -319,8 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as e:
-        print(f"necsa: error: {e}", file=sys.stderr)
+    except (ValueError, OSError) as e:  # bad input, a missing or unreadable file: one line, no traceback
+        print(f"necsa: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("necsa: error: not enough memory for these settings (lower --buffer-size?)", file=sys.stderr)
         return 2
 
 

@@ -48,3 +48,22 @@ def test_wrapper_rewards_follow_the_backward_window():
 def test_wrapper_width_check():
     with pytest.raises(ValueError, match="takes width 5, but mode 'state' gives 4"):
         NecsaRewardWrapper(gym.make("InvertedPendulum-v5"), make_core(), mode="state")
+
+
+def test_wrapper_with_the_auto_abstraction():
+    """projection_dim auto: no revision while it calibrates, revisions from the chosen grid after it."""
+    low = np.r_[-2 * np.ones(4), -3.0]
+    core = Necsa(low, -low, grid=3, order=2, projection_dim="auto", calibration_steps=150, seed=1)
+    env = NecsaRewardWrapper(gym.make("InvertedPendulum-v5"), core)
+    rng = np.random.default_rng(0)
+    deltas_during, deltas_after = [], []
+    for ep in range(40):
+        env.reset(seed=ep)
+        done = False
+        while not done:
+            calibrating = core.calibrating
+            _, _, term, trunc, info = env.step(rng.uniform(-3, 3, size=1).astype(np.float32))
+            (deltas_during if calibrating else deltas_after).append(info["necsa_delta"])
+            done = term or trunc
+    assert core.calibration is not None and deltas_during and not any(deltas_during)
+    assert any(deltas_after)

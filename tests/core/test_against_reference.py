@@ -34,6 +34,13 @@ def check_memory_matches(core: Necsa, ref: ReferenceNecsa, episodes) -> None:
     # every stored pattern's average agrees, in every table (every order with back-off)
     assert core.memory.table_sizes() == [len(ref.tables[k]) for k in ref.orders]
     assert core.memory.mean_scores() == pytest.approx([ref.mean_score(k) for k in ref.orders], abs=1e-9)
+    if ref.capacity is not None:  # a bounded memory holds exactly the reference's patterns, by key
+        for i, k in enumerate(ref.orders):
+            pats = list(ref.tables[k])
+            avg, found = core.memory.lookup(np.array([ref.key(p) for p in pats], dtype=np.uint64), table=i)
+            assert found.all()
+            np.testing.assert_allclose(avg, [ref.average(p, k) for p in pats], rtol=1e-12, atol=1e-9)
+        return
     for x, _ in episodes:
         cells = core.cell_keys(x)
         ref_cells = [ref.cell(row) for row in x.tolist()]
@@ -107,6 +114,7 @@ def variants(draw):
         gamma=draw(st.sampled_from([0.0, 0.9, 0.99, 1.0])),
         backoff=draw(st.booleans()),
         prior=draw(st.sampled_from([0.0, 0.5, 1.0, 4.0])),
+        capacity=draw(st.sampled_from([None, None, 1, 3, 10, 40])),
     )
 
 

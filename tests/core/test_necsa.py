@@ -298,6 +298,8 @@ VARIANTS = [
     {"backoff": True},
     {"prior": 2.0},
     {"backoff": True, "prior": 1.0, "baseline": "behaviour", "form": "potential", "score_range": (-1.0, 1.0)},
+    {"capacity": 30},
+    {"capacity": 7, "backoff": True, "prior": 2.0},
 ]
 
 
@@ -360,6 +362,9 @@ def test_version_1_file_loads_with_the_defaults(tmp_path):
         ({"backoff": "yes"}, "backoff must be True or False"),
         ({"score_range": (5.0, 1.0)}, "score_range must be a pair"),
         ({"score_range": 3.0}, "score_range must be None or a pair"),
+        ({"capacity": 0}, "capacity must be None"),
+        ({"capacity": 2.5}, "capacity must be None"),
+        ({"capacity": "10"}, "capacity must be None"),
     ],
 )
 def test_bad_variant_settings_are_refused(kw, match):
@@ -457,3 +462,17 @@ def test_auto_revise_and_add_while_calibrating():
 def test_bad_auto_settings_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         auto_core(**kw)
+
+
+def test_bounded_memory_keeps_the_most_recent_patterns():
+    core = make_core(capacity=25)
+    for x, r in random_episodes(30, seed=3):
+        core.process_episode(x, r)
+        assert len(core.memory) <= 25
+    assert len(core.memory) == 25
+    loaded_counts = core.memory.counts()
+    assert loaded_counts.shape == (25,) and loaded_counts.min() >= 1
+    unbounded = make_core()
+    for x, r in random_episodes(30, seed=3):
+        unbounded.process_episode(x, r)
+    assert len(unbounded.memory) > 25

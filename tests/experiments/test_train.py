@@ -131,8 +131,8 @@ def same_policy(a, b):
     return pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
-def kill_after_first_checkpoint(argv, run_dir):
-    """Start ``necsa ARGV`` in a process, SIGKILL it once its first checkpoint is complete."""
+def kill_after_first_checkpoint(argv, run_dir, checkpoints=1):
+    """Start ``necsa ARGV`` in a process, SIGKILL it once its first (or ``checkpoints``-th) checkpoint is complete."""
     import os
     import signal
     import subprocess
@@ -141,7 +141,7 @@ def kill_after_first_checkpoint(argv, run_dir):
 
     proc = subprocess.Popen([sys.executable, "-m", "necsa.cli", *argv])
     deadline = time.monotonic() + 300
-    while not list((run_dir / "checkpoints").glob("step-*/state.json")) and time.monotonic() < deadline:
+    while len(list((run_dir / "checkpoints").glob("step-*/state.json"))) < checkpoints and time.monotonic() < deadline:
         assert proc.poll() is None, "the run ended before its first checkpoint"
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
@@ -207,3 +207,29 @@ def test_q_measure_run_scores_patterns_by_the_critic(tmp_path):
     assert (core.memory.g_min, core.memory.g_max) != (min(returns), max(returns))
     assert any(float(r["mean_abs_delta"]) > 0 for r in eps)
     assert json.loads((run / "config.json").read_text())["measure"] == "q"
+
+
+@pytest.mark.parametrize("revision", ["episode", "sample"])
+def test_auto_abstraction_checkpointed_while_calibrating_resumes_identically(tmp_path, revision, capsys):
+    """projection_dim auto (SPEC 12): killed after a checkpoint taken during the calibration, resumed:
+    the same logs, the same policy and memory; config.json and the log say what was chosen and why."""
+    settings = dict(SMALL, steps=1600, checkpoint_every=500, projection_dim="auto", calibration_steps=700,
+                    revision=revision)  # fmt: skip
+    whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
+    assert "auto abstraction: " in capsys.readouterr().out
+    cal = json.loads((whole / "config.json").read_text())["calibration"]
+    assert cal["steps"] >= 700 and cal["chosen_dim"] in (None, 4, 3, 2) and len(cal["candidates"]) >= 2
+    killed = tmp_path / "killed"
+    argv = ["train", "--out", str(killed)] + [
+        f"--{k.replace('_', '-')}={v}" for k, v in settings.items() if k not in ("hidden_sizes", "quiet")
+    ] + ["--quiet", "--hidden-sizes", "32", "32"]  # fmt: skip
+    kill_after_first_checkpoint(argv, killed)  # at step 500: still calibrating
+    assert "calibration" not in json.loads((killed / "config.json").read_text())
+    assert main(["train", "--resume", str(killed), "--quiet"]) == 0
+    for name in ("eval.csv", "episodes.csv"):
+        assert (killed / name).read_text() == (whole / name).read_text(), name
+    assert same_policy(killed / "policy.pt", whole / "policy.pt")
+    a, b = Necsa.load(killed / "necsa_memory.npz"), Necsa.load(whole / "necsa_memory.npz")
+    assert a.calibration == b.calibration
+    assert np.array_equal(a.memory.state().keys, b.memory.state().keys)
+    assert json.loads((killed / "config.json").read_text())["calibration"] == cal

@@ -40,6 +40,7 @@ class TableState:
     main_size: int
     sum_of_averages: float
     sum_of_weights: float = 0.0
+    last: np.ndarray | None = None  # int64, bounded memories only: last updating episode, -1 = evicted
 
 
 @dataclass(frozen=True)
@@ -80,12 +81,14 @@ class _Run:
     ``numpy.searchsorted`` when its fullest bucket is wider than ``_MAX_WINDOW``.
     """
 
-    __slots__ = ("keys", "sums", "counts", "indexed", "_padded", "_dir", "_shift", "_window")
+    __slots__ = ("keys", "sums", "counts", "last", "indexed", "_padded", "_dir", "_shift", "_window")
 
-    def __init__(self, keys=None, sums=None, counts=None, indexed: bool = False) -> None:
+    def __init__(self, keys=None, sums=None, counts=None, indexed: bool = False, last=None) -> None:
         self.keys = np.empty(0, np.uint64) if keys is None else keys
         self.sums = np.empty(0, np.float64) if sums is None else sums
         self.counts = np.empty(0, np.int64) if counts is None else counts
+        # bounded memories only: the episode that last updated each pattern, -1 once it is evicted
+        self.last = last
         self.indexed = indexed
         self._build_directory()
 
@@ -114,10 +117,11 @@ class _Run:
 
     @property
     def nbytes(self) -> int:
+        extra = 0 if self.last is None else self.last.nbytes
         if self._dir is None:
-            return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes
+            return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes + extra
         # self.keys is a view of self._padded: count the padded array, once
-        return self._padded.nbytes + self._dir.nbytes + self.sums.nbytes + self.counts.nbytes
+        return self._padded.nbytes + self._dir.nbytes + self.sums.nbytes + self.counts.nbytes + extra
 
     def find(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of ``q`` in this run (always valid indices) and whether each key is present."""
@@ -135,16 +139,20 @@ class _Run:
         np.minimum(pos, n - 1, out=pos)
         return pos, hit.any(axis=1)
 
-    def insert(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> None:
-        """Insert sorted keys that are not in the run yet."""
+    def insert(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, last=None) -> None:
+        """Insert sorted keys that are not in the run yet (with their ``last`` in a bounded memory)."""
+        fields = [("keys", keys), ("sums", sums), ("counts", counts)]
+        if self.last is not None:
+            fields.append(("last", last))
         if len(self) == 0:
-            self.keys, self.sums, self.counts = keys.copy(), sums.copy(), counts.copy()
+            for name, new in fields:
+                setattr(self, name, new.copy())
         else:
             n, m = self.keys.shape[0], keys.shape[0]
             at = np.searchsorted(self.keys, keys) + np.arange(m)  # where the new keys land
             old = np.ones(n + m, bool)
             old[at] = False
-            for name, new in (("keys", keys), ("sums", sums), ("counts", counts)):
+            for name, new in fields:
                 cur = getattr(self, name)
                 out = np.empty(n + m, cur.dtype)
                 out[at] = new
@@ -154,18 +162,32 @@ class _Run:
 
 
 class _Table:
-    """The patterns of one order: two sorted runs and the running sums behind their mean score."""
+    """The patterns of one order: two sorted runs and the running sums behind their mean score.
 
-    __slots__ = ("main", "recent", "sum_a", "sum_w")
+    A bounded table (``bounded=True``, SPEC section 11) also keeps, per pattern, the episode that
+    last updated it; an evicted pattern stays in its run as a tombstone (``last = -1``, absent to
+    every lookup) until the next merge compacts the runs, and is reset if its key comes back.
+    """
 
-    def __init__(self) -> None:
-        self.main = _Run(indexed=True)
-        self.recent = _Run()
+    __slots__ = ("main", "recent", "sum_a", "sum_w", "bounded", "n_dead", "hist", "oldest")
+
+    def __init__(self, bounded: bool = False) -> None:
+        self.bounded = bounded
+        self.main = self._run(indexed=True)
+        self.recent = self._run()
         self.sum_a = 0.0  # sum_p E_p / (eta_p + n0): with n0 = 0 the sum of the pattern averages A_p
         self.sum_w = 0.0  # sum_p 1 / (eta_p + n0), kept only when n0 > 0
+        self.n_dead = 0  # tombstones of evicted patterns in the runs
+        # bounded: live patterns per last-updating episode, and the oldest episode that still has one,
+        # so that an eviction finds its cut without sorting the table
+        self.hist = np.zeros(1024 if bounded else 0, np.int64)
+        self.oldest = 0
+
+    def _run(self, indexed: bool = False) -> _Run:
+        return _Run(indexed=indexed, last=np.empty(0, np.int64) if self.bounded else None)
 
     def __len__(self) -> int:
-        return len(self.main) + len(self.recent)
+        return len(self.main) + len(self.recent) - self.n_dead
 
     def locate(self, q: np.ndarray):
         """Positions and presence of keys ``q`` in the main run and (where not in main) the recent run."""
@@ -181,16 +203,35 @@ class _Table:
         s = np.where(in_m, main.sums[pos_m] if len(main) else 0.0, recent.sums[pos_r] if len(recent) else 0.0)
         c = np.where(in_m, main.counts[pos_m] if len(main) else 1, recent.counts[pos_r] if len(recent) else 1)
         found = in_m | in_r
+        if self.bounded and (self.n_dead or found.any()):  # a tombstone is absent
+            last = np.where(in_m, main.last[pos_m] if len(main) else -1, recent.last[pos_r] if len(recent) else -1)
+            found &= last >= 0
         c[~found] = 1
         return s, c, found
 
-    def add(self, u, add, cnt, located, n0: float, exact: float | None) -> None:
+    def add(self, u, add, cnt, located, n0: float, exact: float | None, episode: int = 0) -> None:
         """Add ``add`` to the return sums and ``cnt`` to the counts of the unique keys ``u``.
 
         ``exact``: the return that every occurrence added (a new key's average is then exactly it).
+        ``episode``: the index of the episode (a bounded table records it as each key's last update).
         """
         pos_m, in_m, pos_r, in_r = located
         for run, pos, present in ((self.main, pos_m, in_m), (self.recent, pos_r, in_r)):
+            if self.bounded and present.any():  # tombstones that come back start afresh
+                dead = present.copy()
+                dead[present] = run.last[pos[present]] < 0
+                if dead.any():
+                    p = pos[dead]
+                    self._count(episode, int(dead.sum()))
+                    run.sums[p] = add[dead]
+                    run.counts[p] = cnt[dead]
+                    run.last[p] = episode
+                    w = 1.0 / (cnt[dead] + n0)
+                    self.sum_a += float((add[dead] * w).sum())
+                    if n0:
+                        self.sum_w += float(w.sum())
+                    self.n_dead -= int(dead.sum())
+                    present = present & ~dead
             if present.any():
                 p = pos[present]
                 if n0 == 0.0:
@@ -206,10 +247,18 @@ class _Table:
                     new_w = 1.0 / (run.counts[p] + n0)
                     self.sum_a += float((run.sums[p] * new_w - old).sum())
                     self.sum_w += float((new_w - old_w).sum())
+                if self.bounded:
+                    np.subtract.at(self.hist, run.last[p], 1)
+                    self._count(episode, p.shape[0])
+                    run.last[p] = episode
         new = ~(in_m | in_r)
         if new.any():
             new_cnt = cnt[new].astype(np.int64)
-            self.recent.insert(u[new], add[new], new_cnt)
+            last = None
+            if self.bounded:
+                last = np.full(new_cnt.shape[0], episode, np.int64)
+                self._count(episode, new_cnt.shape[0])
+            self.recent.insert(u[new], add[new], new_cnt, last)
             if n0 == 0.0:
                 # a new key's average is g exactly (not g * count / count) when it adds the return
                 self.sum_a += exact * int(new_cnt.shape[0]) if exact is not None else float((add[new] / new_cnt).sum())
@@ -220,11 +269,60 @@ class _Table:
             if len(self.recent) > max(_MIN_RECENT, 64 * math.isqrt(len(self.main))):
                 self.merge(n0)
 
+    def _count(self, episode: int, n: int) -> None:
+        """``n`` more live patterns were last updated by ``episode``."""
+        if episode >= self.hist.shape[0]:
+            self.hist = np.concatenate([self.hist, np.zeros(max(episode + 1, 2 * self.hist.shape[0]), np.int64)])
+        self.hist[episode] += n
+
+    def evict(self, capacity: int, n0: float) -> None:
+        """SPEC 11: while more than ``capacity`` patterns are stored, evict the least recently updated
+        (ties: smaller count first, then smaller key); their averages leave the running sums."""
+        excess = len(self) - capacity
+        if excess <= 0:
+            return
+        # the cut: the oldest episodes whose live patterns add up to the excess (from the histogram)
+        cut, total = self.oldest, 0
+        while True:
+            total += int(self.hist[cut])
+            if total >= excess:
+                break
+            cut += 1
+        runs = (self.main, self.recent)
+        cands = [np.flatnonzero((r.last <= cut) & (r.last >= 0)) for r in runs]
+        last = np.concatenate([r.last[c] for r, c in zip(runs, cands, strict=True)])
+        keys = np.concatenate([r.keys[c] for r, c in zip(runs, cands, strict=True)])
+        counts = np.concatenate([r.counts[c] for r, c in zip(runs, cands, strict=True)])
+        gone = np.lexsort((keys, counts, last))[:excess]
+        n_main = cands[0].shape[0]
+        for run, idx in (
+            (self.main, cands[0][gone[gone < n_main]]),
+            (self.recent, cands[1][gone[gone >= n_main] - n_main]),
+        ):
+            if idx.size:
+                w = 1.0 / (run.counts[idx] + n0)
+                self.sum_a -= float((run.sums[idx] * w).sum()) if n0 else float((run.sums[idx] / run.counts[idx]).sum())
+                if n0:
+                    self.sum_w -= float(w.sum())
+                np.subtract.at(self.hist, run.last[idx], 1)
+                run.last[idx] = -1
+        self.n_dead += excess
+        while self.oldest < self.hist.shape[0] - 1 and self.hist[self.oldest] == 0:
+            self.oldest += 1
+        if self.n_dead > max(_MIN_RECENT, len(self)):  # mostly tombstones: compact now
+            self.merge(n0)
+
     def merge(self, n0: float) -> None:
-        """Fold the recent run into the main run, and recompute the running sums exactly."""
+        """Fold the recent run into the main run (dropping tombstones), and recompute the running sums exactly."""
         r = self.recent
-        self.main.insert(r.keys, r.sums, r.counts)
-        self.recent = _Run()
+        if self.bounded and self.n_dead:
+            keep_m, keep_r = self.main.last >= 0, r.last >= 0
+            m = self.main
+            self.main = _Run(m.keys[keep_m], m.sums[keep_m], m.counts[keep_m], indexed=True, last=m.last[keep_m])
+            r = _Run(r.keys[keep_r], r.sums[keep_r], r.counts[keep_r], last=r.last[keep_r])
+            self.n_dead = 0
+        self.main.insert(r.keys, r.sums, r.counts, r.last)
+        self.recent = self._run()
         if n0 == 0.0:
             self.sum_a = float((self.main.sums / self.main.counts).sum())
         else:
@@ -240,6 +338,7 @@ class _Table:
             main_size=len(m),
             sum_of_averages=self.sum_a,
             sum_of_weights=self.sum_w,
+            last=np.concatenate([m.last, r.last]) if self.bounded else None,
         )
 
     @classmethod
@@ -267,11 +366,20 @@ class _Table:
             raise ValueError("memory has counts below 1 or non-finite return sums: the file is corrupt")
         if not (math.isfinite(state.sum_of_averages) and math.isfinite(state.sum_of_weights)):
             raise ValueError("memory's running sums are not finite: the file is corrupt")
-        t = cls()
+        last = None if state.last is None else np.asarray(state.last)
+        if last is not None and (last.dtype != np.int64 or last.shape != keys.shape or (n and last.min() < -1)):
+            raise ValueError("memory's last-update array does not fit its keys: the file is corrupt")
+        t = cls(bounded=last is not None)
         own = (lambda a: a.copy()) if copy else (lambda a: a)
-        t.main = _Run(own(keys[:k]), own(sums[:k]), own(counts[:k]), indexed=True)
-        t.recent = _Run(own(keys[k:]), own(sums[k:]), own(counts[k:]))
+        lm, lr = (None, None) if last is None else (own(last[:k]), own(last[k:]))
+        t.main = _Run(own(keys[:k]), own(sums[:k]), own(counts[:k]), indexed=True, last=lm)
+        t.recent = _Run(own(keys[k:]), own(sums[k:]), own(counts[k:]), last=lr)
         t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
+        t.n_dead = 0 if last is None else int((last < 0).sum())
+        if last is not None:
+            live = last[last >= 0]
+            t.hist = np.bincount(live, minlength=1024).astype(np.int64)
+            t.oldest = int(live.min()) if live.size else 0
         return t
 
 
@@ -285,15 +393,24 @@ class EpisodicMemory:
         range starts at ``[lo, hi]`` and only widens (the authors' code, SPEC section 8).
     :param prior: ``n0 >= 0`` pseudo-occurrences at the mean return ``G_mean``:
         ``A_p = (E_p + n0 G_mean) / (eta_p + n0)`` (SPEC section 10.2; 0 is section 5).
+    :param capacity: ``None`` (unbounded) or the most patterns each table holds; after each
+        episode the least recently updated are evicted (SPEC section 11).
     :param tables: how many pattern tables (orders) the memory holds: 1, or ``m`` with back-off
         (table ``k - 1`` holds the order-``k`` patterns). They share ``G_min``, ``G_max``,
         ``G_mean`` and the episode count. The single-table methods (``lookup``, ``scores``,
         ``deltas``, ``mean_score``, ``len``) are those of the last table.
     """
 
-    def __init__(self, score_range: tuple[float, float] | None = None, prior: float = 0.0, tables: int = 1) -> None:
+    def __init__(
+        self,
+        score_range: tuple[float, float] | None = None,
+        prior: float = 0.0,
+        tables: int = 1,
+        capacity: int | None = None,
+    ) -> None:
         self.prior = float(prior)
-        self._tables = [_Table() for _ in range(int(tables))]
+        self.capacity = None if capacity is None else int(capacity)
+        self._tables = [_Table(bounded=capacity is not None) for _ in range(int(tables))]
         self.g_min, self.g_max = (math.inf, -math.inf) if score_range is None else map(float, score_range)
         self.n_episodes = 0
         self.return_sum = 0.0  # sum of the episode returns added
@@ -414,13 +531,16 @@ class EpisodicMemory:
             prepared.append((u, total, cnt, located))
         if not add:
             return out
+        episode = self.n_episodes  # this episode's index, the last update of its patterns
         self.g_min = min(self.g_min, lo)
         self.g_max = max(self.g_max, hi)
         self.n_episodes += 1
         self.return_sum += g
         for table, (u, total, cnt, located) in zip(self._tables, prepared, strict=True):
             if u.shape[0]:
-                table.add(u, total, cnt, located, self.prior, g if values is None else None)
+                table.add(u, total, cnt, located, self.prior, g if values is None else None, episode)
+            if self.capacity is not None:
+                table.evict(self.capacity, self.prior)
         return out
 
     def add_episode(self, keys: np.ndarray, episode_return: float, values: np.ndarray | None = None) -> None:
@@ -458,7 +578,9 @@ class EpisodicMemory:
         )
 
     @classmethod
-    def from_state(cls, state: MemoryState, prior: float = 0.0, copy: bool = True) -> EpisodicMemory:
+    def from_state(
+        cls, state: MemoryState, prior: float = 0.0, copy: bool = True, capacity: int | None = None
+    ) -> EpisodicMemory:
         """Rebuild a memory from a snapshot, checking that it is consistent.
 
         ``copy=False`` adopts the snapshot's arrays (they must not be used elsewhere afterwards).
@@ -470,7 +592,12 @@ class EpisodicMemory:
             raise ValueError("memory has patterns but no return range: the file is corrupt")
         if not math.isfinite(state.return_sum) or (state.baseline is not None and not math.isfinite(state.baseline)):
             raise ValueError("memory's return sum or baseline is not finite: the file is corrupt")
-        m = cls(prior=prior, tables=len(tables))
+        bounded = {t.bounded for t in tables}
+        if len(bounded) > 1 or (bounded == {True}) != (capacity is not None):
+            raise ValueError("memory's bounded tables do not fit its capacity setting: the file is corrupt")
+        if capacity is not None and any(len(t) > capacity for t in tables):
+            raise ValueError(f"memory holds more patterns than its capacity {capacity}: the file is corrupt")
+        m = cls(prior=prior, tables=len(tables), capacity=capacity)
         m._tables = tables
         m.g_min, m.g_max, m.n_episodes = float(state.g_min), float(state.g_max), int(state.n_episodes)
         m.return_sum = float(state.return_sum)
@@ -480,7 +607,8 @@ class EpisodicMemory:
     def counts(self, table: int = -1) -> np.ndarray:
         """Occurrence counts ``eta_p`` of all stored patterns (for visit-density statistics)."""
         t = self._tables[table]
-        return np.concatenate([t.main.counts, t.recent.counts])
+        c = np.concatenate([t.main.counts, t.recent.counts])
+        return c[np.concatenate([t.main.last, t.recent.last]) >= 0] if t.bounded else c
 
     @property
     def nbytes(self) -> int:

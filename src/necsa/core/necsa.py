@@ -58,6 +58,25 @@ def _check_finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name} holds {what} ({value}) at step {where[0]}, dimension {where[1]}")
 
 
+def _as_keys(keys) -> np.ndarray:
+    """Pattern keys as a 1-D uint64 array, or a ValueError (floats, negatives, text are no keys)."""
+    a = np.asarray(keys)
+    if a.ndim != 1 or not (a.dtype == np.uint64 or (np.issubdtype(a.dtype, np.integer) and (a >= 0).all())):
+        raise ValueError(
+            f"keys must be a 1-D array of uint64 pattern keys (from Necsa.keys), got dtype {a.dtype}, shape {a.shape}"
+        )
+    return a.astype(np.uint64, copy=False)
+
+
+def _is_integer(v) -> bool:
+    """An int (or numpy integer, or a float with an integral value), not a bool."""
+    if isinstance(v, bool | np.bool_):
+        return False
+    if isinstance(v, int | np.integer):
+        return True
+    return isinstance(v, float | np.floating) and math.isfinite(v) and float(v).is_integer()
+
+
 def _real(name: str, v) -> float:
     """``v`` as a finite float, or a ValueError naming the setting."""
     if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
@@ -94,6 +113,8 @@ class NecsaConfig:
         one in memory (SPEC 10.1).
     :param prior: ``n0 >= 0`` pseudo-occurrences at the mean return: ``A_p = (E_p + n0 G_mean) /
         (eta_p + n0)`` (SPEC 10.2).
+    :param capacity: ``None`` (unbounded) or the most patterns the memory holds (per order with
+        back-off); the least recently updated are evicted after each episode (SPEC 11).
     """
 
     low: tuple[float, ...]
@@ -112,6 +133,7 @@ class NecsaConfig:
     gamma: float = 0.99
     backoff: bool = False
     prior: float = 0.0
+    capacity: int | None = None
     dim: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -132,9 +154,9 @@ class NecsaConfig:
         if bad.size:
             k = bad[0]
             raise ValueError(f"low[{k}] = {low[k]} is not below high[{k}] = {high[k]}: each low must be < its high")
-        if isinstance(self.grid, bool) or int(self.grid) != self.grid or self.grid < 2:
+        if not _is_integer(self.grid) or self.grid < 2 or self.grid > 2**31:
             raise ValueError(f"grid must be an integer >= 2 (intervals per dimension), got {self.grid!r}")
-        if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 1:
+        if not _is_integer(self.order) or self.order < 1 or self.order > 2**31:
             raise ValueError(f"order must be an integer >= 1 (steps per pattern), got {self.order!r}")
         try:
             eps = _real("epsilon", self.epsilon)
@@ -145,6 +167,11 @@ class NecsaConfig:
         pd = self.projection_dim
         if pd is not None and pd != "auto" and (isinstance(pd, bool) or not isinstance(pd, int | np.integer) or pd < 1):
             raise ValueError(f"projection_dim must be None or an integer >= 1 (or 'auto'), got {pd!r}")
+        if pd is not None and pd != "auto" and pd > low.shape[0]:
+            raise ValueError(
+                f"projection_dim must be None or an integer >= 1 and at most the {low.shape[0]} dimensions of x "
+                f"(a projection reduces them), got {pd!r}"
+            )
         target = _real("target_hit_rate", self.target_hit_rate)
         if not 0.0 < target <= 1.0:
             raise ValueError(f"target_hit_rate must be in (0, 1] (a fraction of windows), got {target!r}")
@@ -180,6 +207,12 @@ class NecsaConfig:
             raise ValueError(
                 f"prior must be a finite number >= 0 (pseudo-occurrences n0, at most {_MAX_PRIOR:g}), got {prior!r}"
             )
+        if self.capacity is not None and (not _is_integer(self.capacity) or not 1 <= self.capacity <= 2**62):
+            raise ValueError(
+                f"capacity must be None (unbounded) or an integer >= 1 (patterns kept), got {self.capacity!r}"
+            )
+        if self.capacity is not None:
+            object.__setattr__(self, "capacity", int(self.capacity))
         for name, v in (("baseline_rate", rate), ("gamma", gamma), ("prior", prior), ("backoff", bool(self.backoff))):
             object.__setattr__(self, name, v)
         object.__setattr__(self, "low", tuple(float(v) for v in low))
@@ -187,6 +220,8 @@ class NecsaConfig:
         object.__setattr__(self, "grid", int(self.grid))
         object.__setattr__(self, "order", int(self.order))
         object.__setattr__(self, "epsilon", float(self.epsilon))
+        if not _is_integer(self.seed) or not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be an integer in [0, 2^63), got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
         if self.projection_dim is not None and self.projection_dim != "auto":
             object.__setattr__(self, "projection_dim", int(self.projection_dim))
@@ -269,6 +304,7 @@ class Necsa:
     :param score_range: ``None`` (returns seen) or ``(lo, hi)``, the initial return range (SPEC 8).
     :param baseline, baseline_rate, form, gamma, backoff, prior: the variants of SPEC section 10
         (keyword only; the defaults are the paper's method), see :class:`NecsaConfig`.
+    :param capacity: bound the memory to this many patterns, least recently updated evicted (SPEC 11).
     """
 
     def __init__(
@@ -290,6 +326,7 @@ class Necsa:
         gamma: float = 0.99,
         backoff: bool = False,
         prior: float = 0.0,
+        capacity: int | None = None,
         _projection: np.ndarray | None = None,
     ) -> None:
         self.config = NecsaConfig(
@@ -309,6 +346,7 @@ class Necsa:
             gamma=gamma,
             backoff=backoff,
             prior=prior,
+            capacity=capacity,
         )
         c = self.config
         self.calibration: Calibration | None = None  # the auto abstraction's choice, once made
@@ -320,7 +358,7 @@ class Necsa:
             self.abstraction = GridAbstraction(
                 np.asarray(c.low), np.asarray(c.high), c.grid, c.projection_dim, c.seed, projection=_projection
             )
-        self.memory = EpisodicMemory(c.score_range, c.prior, tables=c.order if c.backoff else 1)
+        self.memory = EpisodicMemory(c.score_range, c.prior, tables=c.order if c.backoff else 1, capacity=c.capacity)
 
     # ------------------------------------------------------------------ settings
     @property
@@ -386,7 +424,7 @@ class Necsa:
         ``b`` is ``c_bar`` (``baseline="all"``) or the behaviour baseline (0 deltas while it is unset).
         """
         self.check_lookup()
-        keys = np.asarray(keys, dtype=np.uint64)
+        keys = _as_keys(keys)
         if self.config.baseline == "behaviour":
             if self.memory.baseline is None:
                 return np.zeros(keys.shape[0])
@@ -581,6 +619,8 @@ class Necsa:
         for i, t in enumerate(st.tables):
             suffix = "" if i == len(st.tables) - 1 else f"_{i}"
             arrays.update({f"keys{suffix}": t.keys, f"sums{suffix}": t.sums, f"counts{suffix}": t.counts})
+            if t.last is not None:
+                arrays[f"last{suffix}"] = t.last
         if self.abstraction.projection is not None:
             arrays["projection"] = self.abstraction.projection
         meta["calibration"] = None if self.calibration is None else self.calibration.to_dict()
@@ -743,6 +783,7 @@ def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> Episodi
                     main_size=int(t["main_size"]),
                     sum_of_averages=float(t["sum_of_averages"]),
                     sum_of_weights=float(t.get("sum_of_weights", 0.0)),
+                    last=arrays.get(f"last{suffix}"),
                 )
             )
         baseline = meta.get("baseline")
@@ -759,7 +800,8 @@ def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> Episodi
             raise ValueError(
                 f"the file holds {len(tables)} pattern tables, its settings need {want}: the file is corrupt"
             )
-        return EpisodicMemory.from_state(state, prior=config.prior, copy=False)  # the arrays were just read
+        # the arrays were just read: adopt them
+        return EpisodicMemory.from_state(state, prior=config.prior, copy=False, capacity=config.capacity)
     except (KeyError, TypeError) as e:
         raise ValueError(f"{path}: corrupt NECSA file (missing or malformed {e})") from None
     except ValueError as e:

@@ -20,10 +20,12 @@ which is ignored and cleaned up. The previous checkpoint is removed once the new
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -32,7 +34,7 @@ import numpy as np
 
 from necsa.io import synced_write
 
-__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "CHECKPOINT_VERSION"]
+__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "check_checkpoint", "CHECKPOINT_VERSION"]
 
 CHECKPOINT_VERSION = 1
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
@@ -58,7 +60,8 @@ def _is_ale(base) -> bool:
 def check_env_savable(env) -> None:
     """Raise a ValueError naming the fix when this env's state cannot go into a checkpoint."""
     base = _layers(env)[-1]
-    if not (_is_mujoco(base) or _is_ale(base) or isinstance(getattr(base, "state", None), np.ndarray)):
+    classic = type(base).__module__.startswith("gymnasium.envs.classic_control")  # its state is set at reset
+    if not (_is_mujoco(base) or _is_ale(base) or classic or isinstance(getattr(base, "state", None), np.ndarray)):
         raise ValueError(
             f"checkpoints need an env whose state can be saved (MuJoCo, Atari or classic control), "
             f"not {type(base).__name__}: pass --checkpoint-every 0"
@@ -166,32 +169,91 @@ def set_global_rng_state(state: dict[str, Any]) -> None:
 
 
 # ----------------------------------------------------------------------------------------- files
+MANIFEST = "manifest.json"
+KEEP = 2  # checkpoints kept: when the newest fails its check, the run resumes from the one before
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def write_checkpoint_dir(run_dir: Path, step: int, write) -> Path:
     """Atomically create ``RUN/checkpoints/step-NNNNNNNNN``: ``write(tmp)`` fills a temporary
-    directory, which is then renamed; earlier checkpoints and leftovers of killed writes go."""
+    directory, a manifest of every file's SHA-256 is written last, and the directory is renamed.
+    The newest :data:`KEEP` checkpoints are kept; older ones and leftovers of killed writes go."""
     root = run_dir / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step-{step:09d}"
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
     try:
         write(tmp)
+        files = {p.relative_to(tmp).as_posix(): _sha256(p) for p in sorted(tmp.rglob("*")) if p.is_file()}
+        synced_write(tmp / MANIFEST, json.dumps({"files": files}, indent=1))
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    done = sorted(p for p in root.glob("step-*") if p.is_dir())
+    keep = set(done[-KEEP:]) | {final}
     for old in root.iterdir():
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
+        if old not in keep:
+            shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
     return final
 
 
+def check_checkpoint(path: Path) -> str | None:
+    """Why a checkpoint directory cannot be trusted (a file missing, added or changed since it was
+    written), or None if every file matches its manifest. Checkpoints written before manifests
+    existed pass when their ``state.json`` is there."""
+    manifest = path / MANIFEST
+    if not manifest.exists():
+        return None if (path / "state.json").exists() else "incomplete: no manifest and no state.json"
+    try:
+        files = json.loads(manifest.read_text())["files"]
+        if not isinstance(files, dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"{MANIFEST} is unreadable"
+    present = {p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file()} - {MANIFEST}
+    if set(files) != present:
+        missing, extra = sorted(set(files) - present), sorted(present - set(files))
+        return "files " + ", ".join([*(f"{m} missing" for m in missing), *(f"{e} unexpected" for e in extra)])
+    for name, digest in files.items():
+        if _sha256(path / name) != digest:
+            return f"{name} does not match its SHA-256 (changed or damaged since it was written)"
+    return None
+
+
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The newest complete checkpoint of a run directory, or None."""
+    """The newest checkpoint of a run directory that passes :func:`check_checkpoint`, or None if there is none.
+
+    A newer checkpoint that fails its check is named on stderr, and the one before is used. If
+    checkpoints exist but none passes, that is an error (resuming from step 0 would hide it).
+    """
     root = Path(run_dir) / "checkpoints"
-    done = sorted(p for p in root.glob("step-*") if p.is_dir() and (p / "state.json").exists()) if root.is_dir() else []
-    return done[-1] if done else None
+    found = sorted((p for p in root.glob("step-*") if p.is_dir()), reverse=True) if root.is_dir() else []
+    failed = []
+    for p in found:
+        if not (p / MANIFEST).exists() and not (p / "state.json").exists():
+            continue  # never completed (written before manifests existed, and killed): not a checkpoint
+        why = check_checkpoint(p)
+        if why is None:
+            for bad, reason in failed:
+                print(f"necsa: checkpoint {bad} failed its check ({reason}): resuming from {p.name}", file=sys.stderr)
+            return p
+        failed.append((p.name, why))
+    if failed:
+        raise ValueError(
+            f"{run_dir}: no checkpoint passes its check ({'; '.join(f'{n}: {w}' for n, w in failed)}); "
+            f"remove {root} to start the run again from step 0"
+        )
+    return None
 
 
 def _buffer_arrays(buffer) -> dict[str, np.ndarray]:

@@ -23,7 +23,6 @@ backbone's own mean final return in these runs (``normalize="runs"``).
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -127,9 +126,50 @@ def episode_diagnostics(rows: list[dict[str, str]]) -> dict[str, float]:
     return out
 
 
-def _read_csv(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
+def read_rows(path: Path, live: bool = False) -> list[dict[str, float]]:
+    """The rows of a run's CSV log as numbers, every row checked.
+
+    A row that is partial (no line end: a write in progress) or malformed (wrong number of fields,
+    a value that is not a finite number) is skipped with a warning that names the file and line
+    when it is the last line of a ``live`` (unfinished) run; anywhere else it is an error.
+    """
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: unreadable ({e})") from None
+    lines = text.split("\n")
+    complete = lines[:-1]  # a file written row by row ends with a line end
+    partial = lines[-1]
+    if not complete:
+        raise ValueError(f"{path}: no header line")
+    header = complete[0].split(",")
+    rows = []
+    for i, line in enumerate(complete[1:], start=2):
+        row = _parse_row(line, header)
+        if row is None:
+            if live and i == len(complete) and not partial:
+                warnings.warn(f"{path}, line {i}: malformed last row of a live run, skipped: {line!r}", stacklevel=2)
+                continue
+            raise ValueError(f"{path}, line {i}: malformed row {line!r} (expected {len(header)} numbers)")
+        rows.append(row)
+    if partial:
+        if not live:
+            raise ValueError(f"{path}, line {len(lines)}: partial last row {partial!r} in a finished run")
+        warnings.warn(f"{path}, line {len(lines)}: partial last row of a live run, skipped: {partial!r}", stacklevel=2)
+    return rows
+
+
+def _parse_row(line: str, header: list[str]) -> dict[str, float] | None:
+    fields = line.split(",")
+    if len(fields) != len(header):
+        return None
+    try:
+        values = [float(v) for v in fields]
+    except ValueError:
+        return None
+    if not all(math.isfinite(v) for v in values):
+        return None
+    return dict(zip(header, values, strict=True))
 
 
 def _recorded_config(run_dir: Path) -> dict[str, Any]:
@@ -138,8 +178,8 @@ def _recorded_config(run_dir: Path) -> dict[str, Any]:
 
     from necsa.experiments.train import load_config
 
+    config = dataclasses.asdict(load_config(run_dir))  # checks the file, naming it when it is damaged
     raw = json.loads((run_dir / "config.json").read_text())
-    config = dataclasses.asdict(load_config(run_dir))
     config["hidden_sizes"] = list(config["hidden_sizes"])
     config["necsa_core"], config["versions"] = raw.get("necsa_core"), raw.get("versions")
     return config
@@ -158,7 +198,7 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
         finished = (d / "summary.json").exists()
         if not finished and not include_unfinished:
             continue
-        rows = _read_csv(d / "eval.csv")
+        rows = read_rows(d / "eval.csv", live=not finished)
         if not rows:
             continue
         config = _recorded_config(d)
@@ -166,7 +206,7 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
         diagnostics: dict[str, float] = {}
         if (d / "episodes.csv").exists():
             starts = int(config.get("learning_starts", 0))
-            episodes = _read_csv(d / "episodes.csv")
+            episodes = read_rows(d / "episodes.csv", live=not finished)
             g = [float(r["raw_return"]) for r in episodes if int(r["step"]) <= starts]
             random_return = float(np.mean(g)) if g else math.nan
             if config.get("necsa", True):

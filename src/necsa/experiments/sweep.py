@@ -29,33 +29,41 @@ from pathlib import Path
 from typing import Any
 
 from necsa.experiments.train import (
+    BOOKKEEPING,
     NECSA_ONLY,
     RESUME_OVERRIDES,
     TrainConfig,
     is_finished,
     load_config,
     resume,
+    settings_diff,
     train,
 )
 
 __all__ = ["expand", "parse_seeds", "parse_setting", "run_sweep", "run_one", "SweepResult", "NECSA_ONLY"]
 
-# settings that only matter to the NECSA core: baseline runs do not vary them
-# settings that never go into a run's name or its identity
-_BOOKKEEPING = ("out", "quiet", "threads")
-
 
 def parse_seeds(text: str | Iterable[int]) -> list[int]:
     """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,2,7-8"`` -> [0, 2, 7, 8]; a list of ints is returned as is."""
     if not isinstance(text, str):
-        return [int(s) for s in text]
-    seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            a, _, b = part.strip().partition("-")
-            seeds.extend(range(int(a), int(b) + 1) if b else [int(a)])
-    except ValueError:
-        raise ValueError(f"--seeds {text!r}: write seeds like 0-4 or 0,2,5") from None
+        try:
+            seeds = list(text)
+        except TypeError:
+            raise ValueError(f"seeds {text!r}: give a list of integers or a text like 0-4") from None
+        bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+        if bad or not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds {text!r}: give each seed once, as integers >= 0")
+        return seeds
+    seeds = []
+    for part in text.split(","):
+        a, _, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if b else int(a)
+        except ValueError:
+            raise ValueError(f"--seeds {text!r}: write seeds like 0-4 or 0,2,5 (integers >= 0)") from None
+        if hi < lo:
+            raise ValueError(f"--seeds {text!r}: the range {part.strip()!r} is empty (write low-high)")
+        seeds.extend(range(lo, hi + 1))
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"--seeds {text!r}: give each seed once")
     return seeds
@@ -75,8 +83,8 @@ def parse_setting(item: str) -> tuple[str, list[Any]]:
     types = _field_types()
     if not sep or not values:
         raise ValueError(f"--set {item!r}: write --set NAME=V1,V2 (for example --set order=1,3)")
-    if name not in types or name in _BOOKKEEPING or name == "env":
-        known = ", ".join(sorted(set(types) - set(_BOOKKEEPING)))
+    if name not in types or name in BOOKKEEPING or name == "env":
+        known = ", ".join(sorted(set(types) - set(BOOKKEEPING)))
         raise ValueError(f"--set {item!r}: unknown setting {name!r}; known: {known}")
     return name, [_typed(name, types[name], v.strip()) for v in _split_values(name, values)]
 
@@ -172,15 +180,30 @@ def expand(
                 name = run_name(config, names)
                 config.out = str(Path(out) / name)
                 configs.setdefault(name, config)  # a baseline is shared by the NECSA settings
+    check_buildable(configs.values())
     return list(configs.values())
 
 
-def _identity(config: TrainConfig) -> dict[str, Any]:
-    d = dataclasses.asdict(config)
-    for k in _BOOKKEEPING:
-        d.pop(k)
-    d["hidden_sizes"] = list(d["hidden_sizes"])
-    return d
+def check_buildable(configs: Iterable[TrainConfig]) -> None:
+    """Make each task's env once and each NECSA run's core, so that a task that does not exist or a
+    setting only the core can judge (bounds, epsilon's range...) fails before any run starts."""
+    from necsa.experiments.atari import is_atari
+    from necsa.experiments.train import build_core, make_env
+
+    envs: dict[str, Any] = {}
+    try:
+        for c in configs:
+            if c.env not in envs:
+                envs[c.env] = None if is_atari(c.env) else make_env(c.env)
+            if c.necsa:
+                try:
+                    build_core(c, envs[c.env])
+                except ValueError as e:
+                    raise ValueError(f"{Path(c.out).name}: {e}") from None
+    finally:
+        for env in envs.values():
+            if env is not None:
+                env.close()
 
 
 # ----------------------------------------------------------------------------------------- one run
@@ -201,9 +224,8 @@ def run_one(config: TrainConfig) -> str:
     try:
         (run_dir / "error.txt").unlink(missing_ok=True)
         if (run_dir / "config.json").exists():
-            recorded, wanted = _identity(load_config(run_dir)), _identity(config.resolved())
-            if recorded != wanted:
-                diff = sorted(k for k in recorded if recorded[k] != wanted[k])
+            diff = settings_diff(load_config(run_dir), config.resolved())
+            if diff:
                 raise ValueError(
                     f"{run_dir} holds a run with other settings ({', '.join(diff)} differ): "
                     "remove it or give the sweep another --out"
@@ -276,8 +298,8 @@ def run_sweep(
     """
     from tqdm import tqdm
 
-    workers = workers or os.cpu_count() or 1
-    if workers < 1:
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     configs = [dataclasses.replace(c, quiet=True, threads=c.threads or 1) for c in configs]
     status: dict[str, str] = {}

@@ -38,6 +38,7 @@ __all__ = ["NECSA_ONLY", "TrainConfig", "train", "resume", "build_core", "load_c
 NECSA_ONLY = (
     "preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure", "score_range",
     "baseline", "baseline_rate", "form", "backoff", "prior", "target_hit_rate", "calibration_steps",
+    "memory_capacity",
 )  # fmt: skip
 
 # settings that may change when a run is resumed (they do not change what is computed)
@@ -108,6 +109,7 @@ class TrainConfig:
     form: str = "additive"  # SPEC 10.5: additive or potential (gamma: the backbone's discount)
     backoff: bool = False  # SPEC 10.1
     prior: float = 0.0  # SPEC 10.2: n0
+    memory_capacity: int | None = None  # SPEC 11: the most patterns kept (per order); None: unbounded
     eval_every: int = 5000
     eval_episodes: int = 10
     learning_starts: int | None = None
@@ -148,6 +150,7 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Check the settings before anything is trained; messages say what to change."""
+        self._check_types()
         if self.algo not in BACKBONE_DEFAULTS:
             raise ValueError(f"--algo must be one of {', '.join(BACKBONE_DEFAULTS)}, got {self.algo!r}")
         atari = is_atari(self.env)
@@ -225,6 +228,45 @@ class TrainConfig:
             raise ValueError("--prior shrinks towards the mean episode return: it cannot be used with --measure q")
         get_preset(self.env, self.preset)  # unknown preset names fail here
 
+    def _check_types(self) -> None:
+        """Every setting has its declared type (a TOML file or a caller can give anything), and numbers are finite."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            kinds = [k.strip() for k in str(f.type).split("|")]
+            ok = (v is None and "None" in kinds) or (isinstance(v, bool) and "bool" in kinds)
+            ok = ok or (not isinstance(v, bool) and isinstance(v, int) and ("int" in kinds or "float" in kinds))
+            ok = ok or (isinstance(v, float) and "float" in kinds) or (isinstance(v, str) and "str" in kinds)
+            ok = ok or (
+                isinstance(v, tuple) and any(k.startswith("tuple") for k in kinds)
+                and all(isinstance(e, int) and not isinstance(e, bool) and e >= 1 for e in v) and len(v) >= 1
+            )  # fmt: skip
+            flag = "--" + f.name.replace("_", "-")
+            if not ok:
+                wanted = " or ".join(kinds).replace("tuple[int, ...]", "positive integers")
+                raise ValueError(f"{flag} must be {wanted}, got {v!r}")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"{flag} must be a finite number, got {v!r}")
+            if isinstance(v, int) and not isinstance(v, bool) and abs(v) > 2**53:
+                raise ValueError(f"{flag} is too large: {v}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"--seed must be in [0, 2^32), got {self.seed}")
+        if self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not lo < v <= hi:
+                raise ValueError(f"--{name} must be in ({lo:g}, {hi:g}], got {v}")
+        if self.learning_rate is not None and not self.learning_rate > 0:
+            raise ValueError(f"--learning-rate must be > 0, got {self.learning_rate}")
+        if self.exploration_noise < 0:
+            raise ValueError(f"--exploration-noise must be >= 0, got {self.exploration_noise}")
+        if self.exploration_steps is not None and self.exploration_steps < 1:
+            raise ValueError(f"--exploration-steps must be >= 1, got {self.exploration_steps}")
+        if self.memory_capacity is not None and self.memory_capacity < 1:
+            raise ValueError(f"--memory-capacity must be >= 1 (patterns kept), got {self.memory_capacity}")
+        if self.grid is not None and self.grid < 2:
+            raise ValueError(f"--grid must be >= 2 (intervals per dimension), got {self.grid}")
+
     @property
     def run_dir(self) -> Path:
         if self.out:
@@ -276,7 +318,7 @@ def build_core(config: TrainConfig, env) -> Necsa:
     settings = dict(grid=grid, order=config.order, epsilon=epsilon, projection_dim=proj, seed=config.seed,
                     score_range=score_range, baseline=config.baseline, baseline_rate=config.baseline_rate,
                     form=config.form, gamma=config.gamma, backoff=config.backoff, prior=config.prior,
-                    target_hit_rate=config.target_hit_rate,
+                    target_hit_rate=config.target_hit_rate, capacity=config.memory_capacity,
                     calibration_steps=config.calibration_steps or 10_000)  # fmt: skip
     if config.mode == "hidden":  # HiddenFeatures: 64 values in [0, 1]
         return Necsa(np.zeros(HIDDEN_FEATURES), np.ones(HIDDEN_FEATURES), **settings)
@@ -346,13 +388,22 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
     path = Path(run_dir) / "config.json"
     if not path.exists():
         raise ValueError(f"{run_dir} is not a run directory (no config.json)")
-    record = json.loads(path.read_text())
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable run config ({e})") from None
+    if not isinstance(record, dict) or "env" not in record:
+        raise ValueError(f"{path}: not a run config (no env)")
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     values = {k: v for k, v in record.items() if k in fields}
-    values["hidden_sizes"] = tuple(values.get("hidden_sizes", (256, 256)))
+    hidden = values.get("hidden_sizes", (256, 256))
+    values["hidden_sizes"] = tuple(hidden) if isinstance(hidden, list | tuple) else hidden
     if record.get("necsa", True) and "score_range" not in record:
         values["score_range"] = "seen"  # runs recorded before the setting existed normalised by the returns seen
-    return TrainConfig(**values).resolved()
+    try:
+        return TrainConfig(**values).resolved()
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
 
 
 def is_finished(run_dir: str | os.PathLike) -> bool:
@@ -360,14 +411,53 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
     return (Path(run_dir) / "summary.json").exists()
 
 
-def train(config: TrainConfig) -> Path:
-    """Train one run into a new run directory and return it."""
-    config = config.resolved()
-    if (config.run_dir / "eval.csv").exists():
+# files a sweep puts into a run directory before the run starts (they do not make it a run)
+SWEEP_FILES = frozenset({".lock", "error.txt", "log.txt"})
+# settings that never go into a run's identity (how it is shown, not what it computes)
+BOOKKEEPING = ("out", "quiet", "threads")
+
+
+def settings_diff(a: TrainConfig, b: TrainConfig) -> list[str]:
+    """The settings in which two runs differ, bookkeeping (``out``, ``quiet``, ``threads``) aside."""
+    da, db = dataclasses.asdict(a), dataclasses.asdict(b)
+    return sorted(k for k in da if k not in BOOKKEEPING and da[k] != db[k])
+
+
+def _holds_same_run(config: TrainConfig) -> bool:
+    """Whether ``--out`` holds an unfinished run of these settings (to resume); a new or empty directory
+    gives False; anything else is refused before a file is touched."""
+    d = config.run_dir
+    if d.exists() and not d.is_dir():
+        raise ValueError(f"--out {d} is a file: give a new or an empty directory")
+    names = sorted({p.name for p in d.iterdir()} - SWEEP_FILES) if d.exists() else []
+    if not names:
+        return False
+    if "config.json" not in names:
+        shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
         raise ValueError(
-            f"{config.run_dir} already holds a run: choose another --out, remove it, "
-            f"or continue it with --resume {config.run_dir}"
+            f"--out {d} is not empty and holds no run ({shown}): give a new or an empty directory (nothing was touched)"
         )
+    if is_finished(d):
+        raise ValueError(f"--out {d} holds a finished run: choose another --out (nothing was touched)")
+    diff = settings_diff(load_config(d), config)
+    if diff:
+        raise ValueError(
+            f"--out {d} holds a run with other settings ({', '.join(diff)} differ): choose another --out, "
+            f"or continue that run with --resume {d}"
+        )
+    return True
+
+
+def train(config: TrainConfig) -> Path:
+    """Train one run into a new (or empty) run directory and return it.
+
+    If ``config.out`` holds an unfinished run of the same settings, that run is continued (as
+    :func:`resume` would); any other non-empty directory is refused before anything is written.
+    """
+    config = config.resolved()
+    if _holds_same_run(config):
+        print(f"{config.run_dir} holds this run, unfinished: continuing it", flush=True)
+        return resume(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
     return _run(config, resume=False)
 
 
