@@ -233,3 +233,17 @@ def test_auto_abstraction_checkpointed_while_calibrating_resumes_identically(tmp
     assert a.calibration == b.calibration
     assert np.array_equal(a.memory.state().keys, b.memory.state().keys)
     assert json.loads((killed / "config.json").read_text())["calibration"] == cal
+
+
+def test_a_log_resumed_by_a_newer_version_keeps_its_columns(tmp_path):
+    """episodes.csv written before mean_delta / positive_fraction existed: resumed rows fit its header."""
+    from necsa.experiments.train import EPISODE_COLUMNS, _CsvLog
+
+    old = [c for c in EPISODE_COLUMNS if c not in ("mean_delta", "positive_fraction")]
+    path = tmp_path / "episodes.csv"
+    path.write_text(",".join(old) + "\n" + ",".join("1" for _ in old) + "\n")
+    log = _CsvLog(path, EPISODE_COLUMNS)
+    log.write(dict.fromkeys(EPISODE_COLUMNS, 2))
+    log.close()
+    rows = path.read_text().splitlines()
+    assert rows[0] == ",".join(old) and rows[2] == ",".join("2" for _ in old)

@@ -289,7 +289,8 @@ class _Table:
                 break
             cut += 1
         runs = (self.main, self.recent)
-        cands = [np.flatnonzero((r.last <= cut) & (r.last >= 0)) for r in runs]
+        cands = [np.flatnonzero(r.last <= cut) for r in runs]  # one pass; tombstones (-1) dropped below
+        cands = [c[r.last[c] >= 0] for r, c in zip(runs, cands, strict=True)]
         last = np.concatenate([r.last[c] for r, c in zip(runs, cands, strict=True)])
         keys = np.concatenate([r.keys[c] for r, c in zip(runs, cands, strict=True)])
         counts = np.concatenate([r.counts[c] for r, c in zip(runs, cands, strict=True)])

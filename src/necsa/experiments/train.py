@@ -349,14 +349,24 @@ def build_core(config: TrainConfig, env) -> Necsa:
 
 
 class _CsvLog:
-    """Append rows to a CSV file, flushed after each row."""
+    """Append rows to a CSV file, flushed after each row.
+
+    A file that exists already keeps its own header: a run resumed by a newer version that logs
+    more columns goes on writing the columns the file has, so that every row fits its header.
+    """
 
     def __init__(self, path: Path, columns: list[str]) -> None:
-        new = not path.exists()
+        header = None
+        if path.exists() and path.stat().st_size:
+            with path.open(newline="") as f:
+                header = f.readline().rstrip("\n").split(",")
+            missing = sorted(set(header) - set(columns))
+            if missing:
+                raise ValueError(f"{path}: its columns {', '.join(missing)} are not ones this necsa logs")
         self._f = path.open("a", newline="")
         self._w = csv.writer(self._f, lineterminator="\n")
-        self.columns = columns
-        if new:
+        self.columns = header or columns
+        if header is None:
             self._w.writerow(columns)
             self._f.flush()
 
