@@ -1,15 +1,17 @@
 """Wall-clock cost of NECSA on top of its backbone: NECSA-X / X, side by side.
 
-    python benchmarks/overhead.py [--env Hopper-v5] [--algo td3] [--steps 20000]
+    python benchmarks/overhead.py [--env Hopper-v5] [--algo td3] [--steps 20000] [--repeats 3]
         [--revisions episode sample] [--out benchmarks/results/overhead.json]
     python benchmarks/overhead.py --env ALE/Breakout-v5 --algo dqn --steps 20000 --revisions episode \\
         --out benchmarks/results/overhead_dqn.json
 
-One pair of runs per revision mode, each pair in two processes at once (one torch thread each, same
-seed, same steps, the backbone's default random start steps): X beside NECSA-X. The ratio of each
-pair's wall times (training plus one final evaluation episode) is reported, with the env steps
-per second of both; the X runs of different pairs show the noise. Atari backbones (dqn, rainbow)
-support episode revision only.
+``--repeats`` pairs of runs per revision mode (default 3), each pair in two processes at once (one
+torch thread each, same seed, same steps, the backbone's default random start steps): X beside
+NECSA-X, the process started first alternating from pair to pair. Each pair's ratio of wall times
+(training plus one final evaluation episode) is kept; the median ratio and its range over the
+pairs are reported, with the env steps per second of both. One pair is not enough to tell 1.02
+from 1.00 on a shared machine: the same pair rerun on another day differed by 7%. Atari backbones
+(dqn, rainbow) support episode revision only.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import argparse
 import json
 import platform
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -25,15 +28,16 @@ import time
 from pathlib import Path
 
 
-def run_pair(env, algo, steps, seed, revision, tmp):
+def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False):
     cmd = [sys.executable, "-m", "necsa.cli", "train", "--env", env, "--algo", algo, "--seed", str(seed),
            "--steps", str(steps), "--eval-every", str(steps), "--eval-episodes", "1", "--quiet",
            "--checkpoint-every", "0"]  # fmt: skip
     runs = {
-        "baseline": cmd + ["--no-necsa", "--out", str(tmp / f"base-{revision}")],
-        "necsa": cmd + ["--revision", revision, "--out", str(tmp / f"necsa-{revision}")],
+        "baseline": cmd + ["--no-necsa", "--out", str(tmp / f"base-{revision}" / "x")],
+        "necsa": cmd + ["--revision", revision, "--out", str(tmp / f"necsa-{revision}" / "x")],
     }
-    procs = {k: subprocess.Popen(c) for k, c in runs.items()}
+    order = ["necsa", "baseline"] if necsa_first else ["baseline", "necsa"]
+    procs = {k: subprocess.Popen(runs[k]) for k in order}
     t0 = time.perf_counter()
     for k, p in procs.items():
         if p.wait() != 0:
@@ -41,12 +45,31 @@ def run_pair(env, algo, steps, seed, revision, tmp):
     out = {}
     for k in runs:
         prefix = "base" if k == "baseline" else "necsa"
-        s = json.loads((tmp / f"{prefix}-{revision}" / "summary.json").read_text())
+        s = json.loads((tmp / f"{prefix}-{revision}" / "x" / "summary.json").read_text())
         out[k] = s["wall_seconds"]
         out[f"{k}_steps_per_second"] = steps / s["wall_seconds"]
     out["ratio"] = out["necsa"] / out["baseline"]
     out["pair_wall_seconds"] = time.perf_counter() - t0
+    out["necsa_started_first"] = necsa_first
+    for k in runs:  # the next pair writes new run directories at the same paths
+        shutil.rmtree(tmp / f"{'base' if k == 'baseline' else 'necsa'}-{revision}", ignore_errors=True)
     return out
+
+
+def repeated(env, algo, steps, seed, revision, tmp, repeats: int) -> dict:
+    """``repeats`` pairs, the first-started process alternating; the median ratio and its range."""
+    pairs = [run_pair(env, algo, steps, seed, revision, tmp, necsa_first=i % 2 == 1) for i in range(repeats)]
+    ratios = sorted(p["ratio"] for p in pairs)
+    return {
+        "pairs": pairs,
+        "ratio_median": statistics.median(ratios),
+        "ratio_min": ratios[0],
+        "ratio_max": ratios[-1],
+        "necsa": statistics.median(p["necsa"] for p in pairs),
+        "baseline": statistics.median(p["baseline"] for p in pairs),
+        "necsa_steps_per_second": statistics.median(p["necsa_steps_per_second"] for p in pairs),
+        "baseline_steps_per_second": statistics.median(p["baseline_steps_per_second"] for p in pairs),
+    }
 
 
 def main() -> None:
@@ -55,6 +78,7 @@ def main() -> None:
     ap.add_argument("--algo", default="td3")
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=3, help="pairs per revision mode (the median ratio is reported)")
     ap.add_argument("--revisions", nargs="+", default=["episode", "sample"], choices=["episode", "sample"])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/overhead.json"))
     args = ap.parse_args()
@@ -66,9 +90,10 @@ def main() -> None:
             "env": args.env,
             "algo": args.algo,
             "steps": args.steps,
+            "repeats": args.repeats,
         }
         for mode in args.revisions:
-            result[mode] = run_pair(args.env, args.algo, args.steps, args.seed, mode, tmp)
+            result[mode] = repeated(args.env, args.algo, args.steps, args.seed, mode, tmp, args.repeats)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -78,7 +103,8 @@ def main() -> None:
         r = result[mode]
         print(
             f"revision {mode}: NECSA-{name} {r['necsa']:.1f} s ({r['necsa_steps_per_second']:.1f} steps/s), "
-            f"{name} {r['baseline']:.1f} s ({r['baseline_steps_per_second']:.1f} steps/s), ratio {r['ratio']:.3f}"
+            f"{name} {r['baseline']:.1f} s ({r['baseline_steps_per_second']:.1f} steps/s) (medians); ratio median "
+            f"{r['ratio_median']:.3f}, range {r['ratio_min']:.3f}-{r['ratio_max']:.3f} over {args.repeats} pairs"
         )
     print(f"wrote {args.out}")
 

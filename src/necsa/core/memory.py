@@ -203,7 +203,7 @@ class _Table:
         s = np.where(in_m, main.sums[pos_m] if len(main) else 0.0, recent.sums[pos_r] if len(recent) else 0.0)
         c = np.where(in_m, main.counts[pos_m] if len(main) else 1, recent.counts[pos_r] if len(recent) else 1)
         found = in_m | in_r
-        if self.bounded and (self.n_dead or found.any()):  # a tombstone is absent
+        if self.n_dead:  # a tombstone (an evicted pattern not compacted away yet) is absent
             last = np.where(in_m, main.last[pos_m] if len(main) else -1, recent.last[pos_r] if len(recent) else -1)
             found &= last >= 0
         c[~found] = 1

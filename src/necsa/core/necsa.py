@@ -299,7 +299,9 @@ class Necsa:
     :param grid: intervals per dimension ``N`` (``>= 2``).
     :param order: pattern length ``m`` (``>= 1``).
     :param epsilon: revision multiplier (``>= 0``), with no hidden factor (SPEC section 6).
-    :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection).
+    :param projection_dim: project ``x`` to this many dimensions first (``None``: no projection),
+        or ``"auto"``: choose the projection on the first ``calibration_steps`` steps so that
+        patterns recur at ``target_hit_rate`` (SPEC 12; keyword settings of the same names).
     :param seed: seed of the projection matrix.
     :param score_range: ``None`` (returns seen) or ``(lo, hi)``, the initial return range (SPEC 8).
     :param baseline, baseline_rate, form, gamma, backoff, prior: the variants of SPEC section 10
