@@ -43,6 +43,7 @@ from necsa.experiments.train import (
     checkpoint_due,
     make_env,
     new_run_state,
+    record_calibration,
 )
 from necsa.io import synced_write
 
@@ -247,6 +248,7 @@ def run_rainbow(config: TrainConfig, resume: bool) -> Path:
                     episode_log.write(row)
                     writer.add_scalar("necsa/patterns", rec.patterns, row["step"])
                     writer.add_scalar("necsa/hit_rate", rec.hit_rate, row["step"])
+                record_calibration(run_dir, core, state)
             else:
                 for g, length in zip(stats.returns, stats.lens, strict=True):
                     episode_log.write(dict(dataclasses.asdict(EpisodeRecord.plain(g, length)), step=step))
