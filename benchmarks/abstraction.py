@@ -106,6 +106,32 @@ def learning_check(env: str, steps: int, out: str, report: str, workers: int) ->
     return 1 if failed else 0
 
 
+def learning_table(out: str, every: int = 5000) -> list[dict]:
+    """Per ``every`` steps of each run under ``out``: its evaluation return and, for NECSA runs, the
+    hit rate and mean |delta| / mean |reward| of the episodes that ended in that stretch."""
+    from necsa.experiments.report import load_runs, read_rows
+
+    rows: dict[int, dict] = {}
+    for run in load_runs(out, include_unfinished=True):
+        name = run.label
+        for step, ret in zip(run.steps.tolist(), run.returns.tolist(), strict=True):
+            rows.setdefault(int(step), {"step": int(step)})[f"{name}: return"] = ret
+        if not run.config.get("necsa", True):
+            continue
+        eps = read_rows(run.path / "episodes.csv", live=not run.finished)
+        for lo in range(0, int(run.steps.max()), every):
+            sel = [e for e in eps if lo < e["step"] <= lo + every]
+            if not sel:
+                continue
+            steps = sum(e["length"] for e in sel)
+            row = rows.setdefault(lo + every, {"step": lo + every})
+            row[f"{name}: hit rate"] = sum(e["hit_rate"] * e["length"] for e in sel) / steps
+            row[f"{name}: |delta|/|reward|"] = sum(e["mean_abs_delta"] * e["length"] for e in sel) / max(
+                sum(abs(e["raw_return"]) for e in sel), 1e-12
+            )
+    return [rows[k] for k in sorted(rows)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--learning", action="store_true", help="run the learning check instead")
@@ -114,17 +140,29 @@ def main() -> None:
     ap.add_argument("--learning-out", default="benchmarks/results/runs/abstraction")
     ap.add_argument("--learning-report", default="benchmarks/results/abstraction")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--learning-table", action="store_true", help="print and save the learning check's table only")
     ap.add_argument("--steps", type=int, default=10_000)
     ap.add_argument("--tasks", nargs="+", default=MUJOCO)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/abstraction/random_steps.json"))
     args = ap.parse_args()
     if args.learning:
-        raise SystemExit(
-            learning_check(
-                args.learning_env, args.learning_steps, args.learning_out, args.learning_report, args.workers
-            )
+        code = learning_check(
+            args.learning_env, args.learning_steps, args.learning_out, args.learning_report, args.workers
         )
+        if code:
+            raise SystemExit(code)
+    if args.learning or args.learning_table:
+        table = learning_table(args.learning_out)
+        path = Path(args.learning_report) / "learning.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(table, indent=2))
+        cols = sorted({k for r in table for k in r} - {"step"})
+        print("step    " + " | ".join(cols))
+        for r in table:
+            print(f"{r['step']:>6d}  " + " | ".join(f"{r[c]:.3f}" if c in r else "-" for c in cols))
+        print(f"wrote {path}")
+        return
     rows = []
     head = f"{'task':28s} {'dims':>5s} {'chosen':>7s} {'calib':>6s} {'auto':>6s} {'preset':>6s}"
     print(head + "  candidates (dim: hit rate)")
