@@ -1,6 +1,7 @@
 """Screening NECSA's settings against TD3 (issue 10; SPEC sections 8 and 10), through `necsa sweep` and `necsa report`.
 
-    python benchmarks/variants.py --stage 0                  # fidelity: the authors' score range against the range seen
+    python benchmarks/variants.py --stage 0                  # fidelity: the authors' score range against TD3
+    python benchmarks/variants.py --stage 0 --rerun-seen     # ... and the range seen again, in this harness
     python benchmarks/variants.py --stage 1 --base authors   # one SPEC 10 setting at a time on the better stage-0 arm
     python benchmarks/variants.py --stage 2 --base authors --combine baseline=behaviour form=potential
     python benchmarks/variants.py --report-only              # report on what has finished
@@ -14,8 +15,9 @@ episodes.csv, summary.json); running a stage again skips finished runs and resum
 their checkpoints, so the screening can span several sessions. 100k steps take 12-17 minutes a run
 on one core; two run side by side on a 2-core machine (``--workers 2``).
 
-Stage 0: NECSA-TD3 with the ``authors`` presets (score range starting at [0, 1000]) against
-``--set score_range=seen`` (the returns seen; the project's earlier runs) and TD3.
+Stage 0: NECSA-TD3 with the ``authors`` presets (score range starting at [0, 1000]) against TD3.
+Its ``score_range=seen`` arm is the project's earlier sample-efficiency runs (BENCHMARKS.md); with
+``--rerun-seen`` it is run again here (``--set score_range=seen``) so that its records are committed too.
 Stage 1: each of ``baseline=behaviour``, ``baseline=episode``, ``form=potential``, ``backoff=on``,
 ``prior=1`` and ``projection_dim=8`` alone on top of the ``--base`` arm.
 Stage 2: the settings of ``--combine`` together on top of ``--base``.
@@ -46,6 +48,7 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="benchmarks/results/runs/variants")
     p.add_argument("--report", default="benchmarks/results/variants")
+    p.add_argument("--rerun-seen", action="store_true", help="stage 0: also run --set score_range=seen")
     p.add_argument("--report-only", action="store_true", help="report on the runs finished so far")
     args = p.parse_args()
     if args.stage is None and not args.report_only:
@@ -59,7 +62,8 @@ def main() -> int:
     failed = 0
     if args.stage == 0:
         failed |= necsa("sweep", *common, "--necsa", "on", "off", "--seeds", args.seeds)
-        failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", args.seeds, *BASES["seen"])
+        if args.rerun_seen:
+            failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", args.seeds, *BASES["seen"])
     elif args.stage == 1:
         for setting in args.settings:
             failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", args.seeds, *base, "--set", setting)
