@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from necsa import Necsa
+from necsa.experiments.envs import make_env
 from necsa.experiments.presets import PRESETS
-from necsa.experiments.train import TrainConfig, build_core, make_env
+from necsa.experiments.train import TrainConfig, build_core
 
 MUJOCO = [t for t in PRESETS if not t.startswith("ALE/")]
 

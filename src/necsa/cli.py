@@ -11,6 +11,7 @@ import numpy as np
 from necsa import __version__
 from necsa.core import Necsa
 from necsa.core.necsa import BASELINES, FORMS
+from necsa.experiments.train import ALGOS, DEVICES, MEASURES, MODES, REVISIONS
 
 
 def _demo_episode(rng: np.random.Generator, length: int, skill: float) -> tuple[np.ndarray, np.ndarray]:
@@ -80,7 +81,7 @@ def _int_or_auto(text: str) -> int | str:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train NECSA (or the plain baseline with --no-necsa): TD3/DDPG on MuJoCo, DQN/Rainbow on Atari."""
+    """Train NECSA (or the plain baseline with --no-necsa): TD3/DDPG on MuJoCo, DQN/Rainbow on Atari, DrQ-v2 on DMC."""
     import dataclasses
     import tomllib
 
@@ -126,7 +127,7 @@ def _on_off(v) -> bool:
     raise ValueError(f"--necsa takes on and/or off, got {v!r}")
 
 
-SWEEP_FIXED = ("steps", "eval_every", "eval_episodes", "learning_starts", "checkpoint_every")
+SWEEP_FIXED = ("steps", "eval_every", "eval_episodes", "learning_starts", "checkpoint_every", "device")
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -221,20 +222,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--env", help="Gymnasium task, e.g. Hopper-v5")
     t.add_argument(
         "--algo",
-        choices=["td3", "ddpg", "dqn", "rainbow"],
-        help="td3 or ddpg (MuJoCo, default td3), dqn or rainbow (Atari)",
+        choices=ALGOS,
+        help="td3 or ddpg (MuJoCo, default td3), dqn or rainbow (Atari), drqv2 (DMControl pixels)",
     )
     t.add_argument("--seed", type=int)
-    t.add_argument("--steps", type=int, help="env steps (default 100000)")
+    t.add_argument("--steps", type=int, help="env steps (default 100000); DrQ-v2: env frames")
     t.add_argument("--out", help="run directory (default runs/ENV-[necsa-]ALGO-SEED)")
     t.add_argument("--no-necsa", dest="necsa", action="store_const", const=False, help="the plain baseline")
     t.add_argument("--preset", help="authors (default: the authors' effective values) or paper")
     t.add_argument("--grid", type=int)
     t.add_argument("--order", type=int)
     t.add_argument("--epsilon", type=float)
-    t.add_argument("--mode", choices=["state_action", "state", "hidden"], help="default state_action; Atari: hidden")
-    t.add_argument("--revision", choices=["episode", "sample"])
-    t.add_argument("--measure", choices=["returns", "q"], help="score patterns by returns (NECSA) or critic Q")
+    t.add_argument("--mode", choices=MODES, help="default state_action; Atari, DMControl: hidden")
+    t.add_argument("--revision", choices=REVISIONS)
+    t.add_argument("--measure", choices=MEASURES, help="score patterns by returns (NECSA) or critic Q")
     t.add_argument(
         "--projection-dim",
         dest="projection_dim",
@@ -290,13 +291,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, help="default 10000, 0: none")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run from its last checkpoint")
     t.add_argument("--threads", type=int, help="torch threads (default 1)")
+    t.add_argument("--device", choices=DEVICES, help="torch device: auto (default: CUDA where there is one), cpu, cuda")
     t.add_argument("--quiet", action="store_const", const=True, help="no progress bar")
     t.set_defaults(func=cmd_train)
 
     w = sub.add_parser("sweep", help=cmd_sweep.__doc__, description=cmd_sweep.__doc__)
     w.add_argument("--file", help="a TOML sweep file with the same keys ([set] and [fixed] tables); flags override it")
     w.add_argument("--env", nargs="+", help="tasks, e.g. Hopper-v5 Walker2d-v5")
-    w.add_argument("--algo", nargs="+", choices=["td3", "ddpg", "dqn", "rainbow"], help="backbones (default td3)")
+    w.add_argument("--algo", nargs="+", choices=ALGOS, help="backbones (default td3)")
     w.add_argument("--necsa", nargs="+", help="on, off or both (default: on off)")
     w.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default 0)")
     w.add_argument("--set", action="append", metavar="NAME=V1,V2", help="cross a setting, e.g. --set order=1,2,3")
@@ -305,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--eval-episodes", dest="eval_episodes", type=int)
     w.add_argument("--learning-starts", dest="learning_starts", type=int)
     w.add_argument("--checkpoint-every", dest="checkpoint_every", type=int)
+    w.add_argument("--device", choices=DEVICES, help="torch device of every run (default auto)")
     w.add_argument("--out", help="the sweep's directory: one run directory per run inside it")
     w.add_argument("--workers", type=int, help="runs at a time (default: the number of cores)")
     w.add_argument("--ray", metavar="ADDRESS", help="run as Ray tasks: auto, HOST:PORT, or local (a new instance)")

@@ -237,12 +237,12 @@ def test_auto_abstraction_checkpointed_while_calibrating_resumes_identically(tmp
 
 def test_a_log_resumed_by_a_newer_version_keeps_its_columns(tmp_path):
     """episodes.csv written before mean_delta / positive_fraction existed: resumed rows fit its header."""
-    from necsa.experiments.train import EPISODE_COLUMNS, _CsvLog
+    from necsa.experiments.run import EPISODE_COLUMNS, CsvLog
 
     old = [c for c in EPISODE_COLUMNS if c not in ("mean_delta", "positive_fraction")]
     path = tmp_path / "episodes.csv"
     path.write_text(",".join(old) + "\n" + ",".join("1" for _ in old) + "\n")
-    log = _CsvLog(path, EPISODE_COLUMNS)
+    log = CsvLog(path, EPISODE_COLUMNS)
     log.write(dict.fromkeys(EPISODE_COLUMNS, 2))
     log.close()
     rows = path.read_text().splitlines()

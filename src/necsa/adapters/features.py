@@ -17,7 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["HiddenFeatures"]
+__all__ = ["HIDDEN_FEATURES", "HiddenFeatures"]
+
+HIDDEN_FEATURES = 64  # the authors' Linear(3136, 64) + Sigmoid on the Q-network's trunk
 
 
 class HiddenFeatures:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 __all__ = ["EpisodeRecord"]
 
@@ -22,6 +22,10 @@ class EpisodeRecord:
     mean_delta: float = 0.0  # signed: a familiarity bonus shows as a positive mean
     positive_fraction: float = 0.0  # of the changed rewards, the fraction raised
     added: int = 0  # the buffer's add() calls when the episode ended (to place it among env steps)
+
+    def to_dict(self) -> dict:
+        """The record's fields by name (the columns of ``episodes.csv`` and a few more)."""
+        return asdict(self)
 
     @classmethod
     def plain(cls, episode_return: float, length: int, env: int = 0) -> EpisodeRecord:

@@ -1,21 +1,16 @@
-"""Checkpoints of a training run that a killed process can be resumed from, bit for bit.
+"""Checkpoint directories and the state that goes into them, for every backbone.
 
-A checkpoint is taken after an env step has been stored in the replay buffer and before that step's
-gradient update (``on_rollout_end`` with ``train_freq=1``). It holds everything the rest of the run
-depends on, in safe formats (no pickle):
+A checkpoint is a directory ``RUN/checkpoints/step-NNNNNNNNN``, written by
+:func:`write_checkpoint_dir`: a function fills a temporary directory (the backbone's files, which
+its own module describes, and the run layer's ``run.json``), a manifest of every file's SHA-256 is
+written last, and the directory is renamed into place. A process killed while writing leaves only
+a temporary directory, which is ignored and cleaned up; the newest :data:`KEEP` checkpoints are
+kept, and :func:`latest_checkpoint` skips (and names) one that fails its manifest.
 
-- ``model.pt``: the policy's state dict (actor, critic and their targets), the optimizers and the
-  torch RNG state, read back with ``torch.load(weights_only=True)``;
-- ``buffer.npz``: the filled part of the replay buffer, NECSA's raw rewards, pattern keys and open
-  episodes included;
-- ``necsa_memory.npz``: the NECSA core's memory (``Necsa.save``);
-- ``state.json``: counters, the numpy / Python / action-space RNG states, the training and
-  evaluation envs' state (MuJoCo physics through ``mj_getState``, time limit, Monitor), and the
-  run's own bookkeeping (rows of the CSV logs, last evaluation, wall time).
-
-Each checkpoint is written into a temporary directory, files fsynced, then renamed to
-``checkpoints/step-NNNNNNNNN``: a process killed while writing leaves only a temporary directory,
-which is ignored and cleaned up. The previous checkpoint is removed once the new one is in place.
+The rest is the state a checkpoint needs from outside the learner, in JSON-able values and arrays
+(no pickle): a Gymnasium env's (:func:`env_state`: MuJoCo physics through ``mj_getState``, the ALE's
+emulator, a classic-control ``state``, the time limit, Monitor, episodic-life and frame-stack
+wrappers) and the global numpy and Python RNGs (:func:`global_rng_state`).
 """
 
 from __future__ import annotations
@@ -34,10 +29,21 @@ import numpy as np
 
 from necsa.io import synced_write
 
-__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "check_checkpoint", "CHECKPOINT_VERSION"]
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "KEEP",
+    "bitgen_state",
+    "check_checkpoint",
+    "check_env_savable",
+    "env_state",
+    "global_rng_state",
+    "latest_checkpoint",
+    "set_env_state",
+    "set_global_rng_state",
+    "write_checkpoint_dir",
+]
 
 CHECKPOINT_VERSION = 1
-_BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
 # ----------------------------------------------------------------------------------------- envs
@@ -77,7 +83,7 @@ def env_state(env) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """
     layers = _layers(env)
     base = layers[-1]
-    out: dict[str, Any] = {"np_random": _bitgen_state(base.np_random)}
+    out: dict[str, Any] = {"np_random": bitgen_state(base.np_random)}
     arrays: dict[str, np.ndarray] = {}
     if _is_mujoco(base):
         import mujoco
@@ -135,19 +141,8 @@ def set_env_state(env, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> 
             layer.obs_queue = deque(list(arrays["frame_stack"]), maxlen=layer.stack_size)
 
 
-def _optimizers(policy) -> dict[str, Any]:
-    """The optimizers of an SB3 policy: actor and critic (TD3, DDPG) or the Q-network's (DQN)."""
-    found = {}
-    for name in ("actor", "critic"):
-        part = getattr(policy, name, None)
-        if part is not None and getattr(part, "optimizer", None) is not None:
-            found[name] = part.optimizer
-    if getattr(policy, "optimizer", None) is not None:
-        found["policy"] = policy.optimizer
-    return found
-
-
-def _bitgen_state(gen: np.random.Generator) -> dict:
+def bitgen_state(gen: np.random.Generator) -> dict:
+    """The state of a numpy Generator's bit generator (JSON-able)."""
     return gen.bit_generator.state
 
 
@@ -254,113 +249,3 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
             f"remove {root} to start the run again from step 0"
         )
     return None
-
-
-def _buffer_arrays(buffer) -> dict[str, np.ndarray]:
-    n = buffer.buffer_size if buffer.full else buffer.pos
-    names = [f for f in _BUFFER_FIELDS if getattr(buffer, f, None) is not None]
-    names += list(getattr(buffer, "checkpoint_fields", ()))
-    arrays = {name: getattr(buffer, name)[:n] for name in names}
-    arrays.update(getattr(buffer, "checkpoint_extra", dict)())
-    return arrays
-
-
-def _restore_buffer(buffer, arrays: dict[str, np.ndarray], pos: int, full: bool) -> None:
-    for name, a in arrays.items():
-        if name.startswith("extra/"):
-            continue
-        getattr(buffer, name)[: len(a)] = a
-    buffer.pos, buffer.full = pos, full
-    if hasattr(buffer, "restore_extra"):
-        buffer.restore_extra({k: v for k, v in arrays.items() if k.startswith("extra/")})
-
-
-def save_checkpoint(run_dir: Path, model, env, eval_env, core, extra: dict[str, Any]) -> Path:
-    """Write a checkpoint of ``model`` (an SB3 off-policy algorithm) and its envs; return its directory.
-
-    ``env`` and ``eval_env`` are the Gymnasium envs (not the VecEnv); ``extra`` is the run's own
-    JSON-able bookkeeping, handed back by :func:`load_checkpoint`.
-    """
-    import torch
-
-    step = int(model.num_timesteps)
-
-    def write(tmp: Path) -> None:
-        blob = {"policy": model.policy.state_dict(), "torch_rng": torch.get_rng_state()}
-        blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
-        torch.save(blob, tmp / "model.pt")
-        buf = model.replay_buffer
-        arrays = _buffer_arrays(buf)
-        env_json, env_arrays = env_state(env)
-        eval_json, eval_arrays = env_state(eval_env)
-        arrays.update({f"env/{k}": v for k, v in env_arrays.items()})
-        arrays.update({f"eval_env/{k}": v for k, v in eval_arrays.items()})
-        arrays["last_obs"] = np.asarray(model._last_obs)
-        if model._last_original_obs is not None:
-            arrays["last_original_obs"] = np.asarray(model._last_original_obs)
-        synced_write(tmp / "buffer.npz", lambda f: np.savez(f, **arrays))
-        if core is not None:
-            core.save(tmp / "necsa_memory.npz")
-        state = {
-            "version": CHECKPOINT_VERSION,
-            "num_timesteps": step,
-            "episode_num": int(model._episode_num),
-            "n_updates": int(model._n_updates),
-            "progress_remaining": float(model._current_progress_remaining),
-            "buffer": {"pos": int(buf.pos), "full": bool(buf.full)},
-            "ep_info_buffer": [{k: float(v) for k, v in info.items()} for info in (model.ep_info_buffer or [])],
-            "rng": global_rng_state(),
-            "action_space_rng": _bitgen_state(model.action_space.np_random),
-            "env": env_json,
-            "eval_env": eval_json,
-            "algo": {k: getattr(model, k) for k in ("_n_calls", "exploration_rate") if hasattr(model, k)},
-            "run": extra,
-        }
-        synced_write(tmp / "state.json", json.dumps(state))
-
-    return write_checkpoint_dir(run_dir, step, write)
-
-
-def load_checkpoint(path: Path, model, env, eval_env, core) -> dict[str, Any]:
-    """Restore a checkpoint into a freshly built model, its envs and core; return the run's bookkeeping.
-
-    The model must be built with the run's settings (same algorithm, networks and buffer); the
-    envs are reset here first so that their wrappers accept steps, then overwritten.
-    """
-    import torch
-
-    state = json.loads((path / "state.json").read_text())
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: checkpoint version {state.get('version')!r}, this necsa reads {CHECKPOINT_VERSION}")
-    blob = torch.load(path / "model.pt", weights_only=True)
-    model.policy.load_state_dict(blob["policy"])
-    for k, opt in _optimizers(model.policy).items():
-        opt.load_state_dict(blob[f"optimizer/{k}"])
-    with np.load(path / "buffer.npz", allow_pickle=False) as f:
-        arrays = {k: f[k] for k in f.files}
-    buf = model.replay_buffer
-    model._last_obs = arrays.pop("last_obs")
-    model._last_original_obs = arrays.pop("last_original_obs", None)
-    env_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("env/")]}
-    eval_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("eval_env/")]}
-    model._last_episode_starts = np.zeros(model.n_envs, dtype=bool)
-    _restore_buffer(buf, arrays, state["buffer"]["pos"], state["buffer"]["full"])
-    if core is not None:
-        core.load_memory(path / "necsa_memory.npz")
-    model.num_timesteps = state["num_timesteps"]
-    model._episode_num = state["episode_num"]
-    model._n_updates = state["n_updates"]
-    model._current_progress_remaining = state["progress_remaining"]
-    from collections import deque
-
-    model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
-    model.ep_success_buffer = deque(maxlen=model._stats_window_size)
-    for k, v in state.get("algo", {}).items():
-        setattr(model, k, v)
-    env.reset()
-    set_env_state(env, state["env"], env_arrays)
-    set_env_state(eval_env, state["eval_env"], eval_arrays)
-    set_global_rng_state(state["rng"])
-    model.action_space.np_random.bit_generator.state = state["action_space_rng"]
-    torch.set_rng_state(blob["torch_rng"])
-    return state["run"]

@@ -4,14 +4,15 @@
 ``scripts/*``), with their hidden factor 10 folded into epsilon (SPEC section 6). ``paper`` are the
 values stated in the paper's text. Tasks are the Gymnasium v5 versions of the authors' v2/v3 tasks
 and ``ALE/<Game>-v5`` for the authors' ``<Game>NoFrameskip-v4``. Atari runs abstract hidden
-features in [0, 1] (``obs_bound`` does not apply), projected from 64 to 24 dimensions.
+features in [0, 1] (``obs_bound`` does not apply), projected from 64 to 24 dimensions; DMControl
+runs (``dm_control/<domain>-<task>-v0``, DrQ-v2) the actor trunk's 50 features in [-1, 1], projected to 24.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["TaskPreset", "PRESETS", "get_preset"]
+__all__ = ["DMC_TASKS", "TaskPreset", "PRESETS", "get_preset"]
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,19 @@ for _game in ("Alien", "Breakout", "Enduro", "MsPacman", "Qbert", "SpaceInvaders
             score_range=_ATARI_RANGE,
         ),
         "paper": TaskPreset(5, 1.0, 24, (0.1, 0.1, 0.1), _ATARI_PAPER, order=1 if _game == "Alien" else 3),
+    }
+
+
+# DMControl from pixels with DrQ-v2 (SPEC 8): the paper's three tasks and four more of DrQ-v2's suite. The
+# actor trunk's 50 features in [-1, 1] are projected to 24 dimensions; the authors' DrQ-v2 code starts the
+# score range at [0, 1] and widens it; the paper's text gives no other values for these tasks
+DMC_TASKS = ("cartpole-balance", "hopper-stand", "walker-walk",  # the paper's
+             "cartpole-swingup", "cheetah-run", "finger-spin", "reacher-easy")  # fmt: skip
+_DMC = "authors' DrQ-v2 code: m = 3, grid 5, 50 -> 24, bounds [-1, 1], epsilon 1.0 (SPEC 8)"
+for _task in DMC_TASKS:
+    PRESETS[f"dm_control/{_task}-v0"] = {
+        "authors": TaskPreset(5, 1.0, 24, (1.0, 1.0, 1.0), _DMC, score_range=(0.0, 1.0)),
+        "paper": TaskPreset(5, 1.0, 24, (1.0, 1.0, 1.0), _DMC + "; the range seen"),
     }
 
 

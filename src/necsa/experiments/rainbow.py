@@ -16,38 +16,25 @@ not run into the new game. The CSV logs are cut back to the checkpoint, as for t
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import time
 from pathlib import Path
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.adapters.record import EpisodeRecord
-from necsa.experiments.checkpoint import (
-    global_rng_state,
-    set_global_rng_state,
-    write_checkpoint_dir,
-)
-from necsa.experiments.train import (
-    EPISODE_COLUMNS,
-    EVAL_COLUMNS,
-    EVAL_EPSILON,
-    HIDDEN_FEATURES,
-    TrainConfig,
-    _CsvLog,
-    _finish_run,
-    _start_run,
-    _truncate_csv,
-    build_core,
-    checkpoint_due,
-    make_env,
-    new_run_state,
-    record_calibration,
-)
+from necsa.experiments.checkpoint import global_rng_state, set_global_rng_state
+from necsa.experiments.envs import make_env
+from necsa.experiments.run import EVAL_EPSILON
 from necsa.io import synced_write
 
-__all__ = ["run_rainbow"]
+if TYPE_CHECKING:
+    from necsa import Necsa
+    from necsa.experiments.run import Run
+    from necsa.experiments.train import TrainConfig
+
+__all__ = ["RainbowBackbone"]
 
 NUM_ATOMS, V_MIN, V_MAX, NOISY_STD = 51, -10.0, 10.0, 0.1
 PER_ALPHA, PER_BETA = 0.5, 0.4
@@ -123,150 +110,102 @@ def _unflatten(arrays: dict[str, np.ndarray]):
 _BUFFER_INTS = ("_size", "_insertion_idx", "last_index", "_ep_len", "_ep_start_idx")
 
 
-def _save(run_dir: Path, step: int, algorithm, buffer, core, extra: dict) -> None:
-    import torch
+class RainbowBackbone:
+    """Tianshou's Rainbow (see the module docstring)."""
 
-    def write(tmp: Path) -> None:
-        torch.save(
-            {
-                "algorithm": algorithm.state_dict(),
-                "optim": algorithm.optim.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-            },
-            tmp / "model.pt",
-        )
+    unit: ClassVar[str] = "step"
+
+    def __init__(self, config: TrainConfig, core: Necsa | None, run_dir: Path) -> None:
+        self.config, self.core = config, core
+        self.algorithm, self.buffer, self.train_collector, self.test_collector = _build(config, core)
+        self.step = 0
+
+    def train(self, run: Run) -> None:
+        from tianshou.utils.torch_utils import policy_within_training_step
+
+        config, core, algorithm, buffer = self.config, self.core, self.algorithm, self.buffer
+        policy = algorithm.policy
+        self.train_collector.reset()
+        while self.step < config.steps:
+            step = self.step
+            n = min(config.train_freq, config.steps - step)
+            frac = min(1.0, step / max(1, config.exploration_steps))
+            policy.set_eps_training(1.0 - frac * (1.0 - 0.05))
+            buffer.set_beta(PER_BETA + (1.0 - PER_BETA) * step / config.steps)
+            with policy_within_training_step(policy):
+                stats = self.train_collector.collect(n_step=n, random=step < config.learning_starts)
+                if step + n > config.learning_starts:
+                    algorithm.update(buffer=buffer, sample_size=config.batch_size)
+            self.step = step = step + n
+            if core is not None:
+                for rec in buffer.pop_finished():
+                    run.episode(dict(rec.to_dict(), step=step - (buffer.n_adds - rec.added)))
+            else:
+                for g, length in zip(stats.returns, stats.lens, strict=True):
+                    run.episode(dict(EpisodeRecord.plain(g, length).to_dict(), step=step))
+            run.advanced(step)
+
+    def evaluate(self, episodes: int) -> np.ndarray:
+        stats = self.test_collector.collect(n_episode=episodes, reset_before_collect=True)
+        return np.asarray(stats.returns, dtype=np.float64)
+
+    def save_policy(self, path: Path) -> None:
+        import torch
+
+        torch.save(self.algorithm.state_dict(), path)
+
+    def save(self, directory: Path) -> None:
+        import torch
+
+        algorithm, buffer = self.algorithm, self.buffer
+        blob = {"algorithm": algorithm.state_dict(), "optim": algorithm.optim.state_dict()}
+        torch.save(dict(blob, torch_rng=torch.get_rng_state()), directory / "model.pt")
         arrays = {f"meta/{k}": v for k, v in _flatten(buffer._meta).items()}
         arrays["weight"] = buffer.weight._value
         if hasattr(buffer, "raw_rew"):
             arrays["raw_rew"] = buffer.raw_rew
-        synced_write(tmp / "buffer.npz", lambda f: np.savez(f, **arrays))
-        if core is not None:
-            core.save(tmp / "necsa_memory.npz")
+        synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
+        if self.core is not None:
+            self.core.save(directory / "necsa_memory.npz")
         state = {
-            "step": step,
+            "step": self.step,
             "algorithm_iter": int(algorithm._iter),
             "buffer": {k: np.asarray(getattr(buffer, k)).tolist() for k in _BUFFER_INTS},
             "buffer_ep_return": np.asarray(buffer._ep_return).tolist(),
             "max_prio": float(buffer._max_prio),
             "n_adds": int(getattr(buffer, "n_adds", 0)),
             "rng": global_rng_state(),
-            "run": extra,
         }
-        synced_write(tmp / "state.json", json.dumps(state))
+        synced_write(directory / "state.json", json.dumps(state))
 
-    write_checkpoint_dir(run_dir, step, write)
+    def restore(self, directory: Path) -> None:
+        import torch
 
-
-def _load(path: Path, algorithm, buffer, core) -> tuple[int, dict]:
-
-    import torch
-
-    state = json.loads((path / "state.json").read_text())
-    blob = torch.load(path / "model.pt", weights_only=True)
-    algorithm.load_state_dict(blob["algorithm"])
-    algorithm.optim.load_state_dict(blob["optim"])
-    algorithm._iter = state["algorithm_iter"]
-    with np.load(path / "buffer.npz", allow_pickle=False) as f:
-        arrays = {k: f[k] for k in f.files}
-    buffer._meta = _unflatten({k.removeprefix("meta/"): v for k, v in arrays.items() if k.startswith("meta/")})
-    tree = {k: v for k, v in vars(buffer.weight).items() if k != "_min"}
-    buffer.weight.__setstate__(dict(tree, _value=arrays["weight"]))  # rebuilds the min tree too
-    if "raw_rew" in arrays:
-        buffer.raw_rew[:] = arrays["raw_rew"]
-        buffer.n_adds = state["n_adds"]
-    for k, v in state["buffer"].items():
-        setattr(buffer, k, np.asarray(v) if isinstance(v, list) else v)
-    buffer._ep_return = np.asarray(state["buffer_ep_return"])
-    buffer._max_prio = state["max_prio"]
-    if len(buffer):  # the game in progress is not continued: end its last stored step
-        last = int(buffer.last_index[0]) if np.ndim(buffer.last_index) else int(buffer.last_index)
-        buffer._meta.truncated[last] = True
-        buffer._meta.done[last] = True
-    if core is not None:
-        core.load_memory(path / "necsa_memory.npz")
-    set_global_rng_state(state["rng"])
-    torch.set_rng_state(blob["torch_rng"])
-    return state["step"], state["run"]
-
-
-# ----------------------------------------------------------------------------------------- the run
-def run_rainbow(config: TrainConfig, resume: bool) -> Path:
-    """Train (or resume) one Rainbow run; the run directory is laid out as :func:`necsa.experiments.train.train`'s."""
-    import torch
-    from tianshou.utils.torch_utils import policy_within_training_step
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
-    torch.set_num_threads(config.threads)
-    probe = make_env(config.env, training=True)
-    core = build_core(config, probe) if config.necsa else None
-    probe.close()
-    run_dir, checkpoint = _start_run(config, core, resume)
-    algorithm, buffer, train_collector, test_collector = _build(config, core)
-    policy = algorithm.policy
-    state = new_run_state()
-    step = 0
-    if checkpoint is not None:
-        step, extra = _load(checkpoint, algorithm, buffer, core)
-        state.update(extra)
-        state["resumed_at"] = [*state["resumed_at"], step]
-        _truncate_csv(run_dir / "eval.csv", state.pop("eval_rows"))
-        _truncate_csv(run_dir / "episodes.csv", state.pop("episode_rows"))
+        algorithm, buffer, core = self.algorithm, self.buffer, self.core
+        state = json.loads((directory / "state.json").read_text())
+        blob = torch.load(directory / "model.pt", weights_only=True)
+        algorithm.load_state_dict(blob["algorithm"])
+        algorithm.optim.load_state_dict(blob["optim"])
+        algorithm._iter = state["algorithm_iter"]
+        with np.load(directory / "buffer.npz", allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        buffer._meta = _unflatten({k.removeprefix("meta/"): v for k, v in arrays.items() if k.startswith("meta/")})
+        tree = {k: v for k, v in vars(buffer.weight).items() if k != "_min"}
+        buffer.weight.__setstate__(dict(tree, _value=arrays["weight"]))  # rebuilds the min tree too
+        if "raw_rew" in arrays:
+            buffer.raw_rew[:] = arrays["raw_rew"]
+            buffer.n_adds = state["n_adds"]
+        for k, v in state["buffer"].items():
+            setattr(buffer, k, np.asarray(v) if isinstance(v, list) else v)
+        buffer._ep_return = np.asarray(state["buffer_ep_return"])
+        buffer._max_prio = state["max_prio"]
+        if len(buffer):  # the game in progress is not continued: end its last stored step
+            last = int(buffer.last_index[0]) if np.ndim(buffer.last_index) else int(buffer.last_index)
+            buffer._meta.truncated[last] = True
+            buffer._meta.done[last] = True
         if core is not None:
+            core.load_memory(directory / "necsa_memory.npz")
             buffer.drop_open_episode()
-    eval_log = _CsvLog(run_dir / "eval.csv", EVAL_COLUMNS)
-    episode_log = _CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
-    writer = SummaryWriter(str(run_dir / "tb" / "run_1"))
-    bar = tqdm(
-        total=config.steps, initial=step, disable=config.quiet, unit="step", dynamic_ncols=True, desc=run_dir.name
-    )
-    t0 = time.perf_counter()
-
-    def evaluate(at: int) -> None:
-        stats = test_collector.collect(n_episode=config.eval_episodes, reset_before_collect=True)
-        r = np.asarray(stats.returns, dtype=np.float64)
-        eval_log.write({"step": at, "mean": r.mean(), "std": r.std(), "min": r.min(), "max": r.max()})
-        writer.add_scalar("eval/mean_return", float(r.mean()), at)
-        state["last_eval"], state["last_eval_step"] = float(r.mean()), at
-
-    train_collector.reset()
-    try:
-        while step < config.steps:
-            n = min(config.train_freq, config.steps - step)
-            frac = min(1.0, step / max(1, config.exploration_steps))
-            policy.set_eps_training(1.0 - frac * (1.0 - 0.05))
-            buffer.set_beta(PER_BETA + (1.0 - PER_BETA) * step / config.steps)
-            with policy_within_training_step(policy):
-                stats = train_collector.collect(n_step=n, random=step < config.learning_starts)
-                if step + n > config.learning_starts:
-                    algorithm.update(buffer=buffer, sample_size=config.batch_size)
-            before, step = step, step + n
-            if core is not None:
-                for rec in buffer.pop_finished():
-                    row = dataclasses.asdict(rec)
-                    row["step"] = step - (buffer.n_adds - rec.added)
-                    episode_log.write(row)
-                    writer.add_scalar("necsa/patterns", rec.patterns, row["step"])
-                    writer.add_scalar("necsa/hit_rate", rec.hit_rate, row["step"])
-                record_calibration(run_dir, core, state)
-            else:
-                for g, length in zip(stats.returns, stats.lens, strict=True):
-                    episode_log.write(dict(dataclasses.asdict(EpisodeRecord.plain(g, length)), step=step))
-            if step // config.eval_every > before // config.eval_every:
-                evaluate(step // config.eval_every * config.eval_every)
-            bar.update(n)
-            post = {"eval": f"{state['last_eval']:.1f}"}
-            if core is not None:
-                post["patterns"] = len(core.memory)
-            bar.set_postfix(post, refresh=False)
-            extra = checkpoint_due(config, state, step, t0)
-            if extra is not None:
-                _save(run_dir, step, algorithm, buffer, core, extra)
-        if state["last_eval_step"] != config.steps:
-            evaluate(config.steps)
-    finally:
-        bar.close()
-        eval_log.close()
-        episode_log.close()
-        writer.close()
-    return _finish_run(run_dir, config, state, t0, core, lambda path: torch.save(algorithm.state_dict(), path))
+        set_global_rng_state(state["rng"])
+        torch.set_rng_state(blob["torch_rng"])
+        self.step = state["step"]

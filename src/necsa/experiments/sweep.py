@@ -187,14 +187,14 @@ def expand(
 def check_buildable(configs: Iterable[TrainConfig]) -> None:
     """Make each task's env once and each NECSA run's core, so that a task that does not exist or a
     setting only the core can judge (bounds, epsilon's range...) fails before any run starts."""
-    from necsa.experiments.atari import is_atari
-    from necsa.experiments.train import build_core, make_env
+    from necsa.experiments.envs import is_atari, is_dmc, make_env
+    from necsa.experiments.train import build_core
 
     envs: dict[str, Any] = {}
     try:
         for c in configs:
             if c.env not in envs:
-                envs[c.env] = None if is_atari(c.env) else make_env(c.env)
+                envs[c.env] = None if is_atari(c.env) or is_dmc(c.env) else make_env(c.env)
             if c.necsa:
                 try:
                     build_core(c, envs[c.env])

@@ -1,8 +1,9 @@
-"""One training run: NECSA-TD3/DDPG or the plain TD3/DDPG baseline on a Gymnasium MuJoCo task.
+"""One training run: settings (:class:`TrainConfig`), the NECSA core, and the dispatch to a backbone.
 
-Read top to bottom: settings -> the NECSA core -> the SB3 model -> a callback that logs episodes,
-evaluates and checkpoints -> the run directory (``config.json``, ``eval.csv``, ``episodes.csv``,
-TensorBoard logs, ``checkpoints/``, the final model and NECSA memory, ``summary.json`` once done).
+A run is NECSA (or the plain baseline with ``necsa=False``) on one backbone: TD3 or DDPG on MuJoCo
+and DQN on Atari from Stable-Baselines3 (``sb3.py``), Rainbow on Atari from Tianshou
+(``rainbow.py``), DrQ-v2 on DMControl pixels (``drqv2.py``). What every run shares (the run
+directory, logs, evaluation, checkpoints, resuming) is the run layer, ``run.py``.
 
 :func:`resume` continues a stopped or killed run from its last checkpoint: the CSV logs are cut
 back to the rows written before that checkpoint, so the finished run's logs are the same as those of
@@ -11,27 +12,53 @@ a run that was never stopped (the training itself continues bit for bit on the s
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
 import os
-import platform
-import shutil
-import time
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from necsa import Necsa, __version__
-from necsa.adapters.record import EpisodeRecord
+from necsa import Necsa
+from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.core.necsa import BASELINES, FORMS
-from necsa.experiments.atari import is_atari, make_atari_env
+from necsa.experiments.envs import is_atari, is_dmc, make_env
 from necsa.experiments.presets import get_preset
-from necsa.io import atomic_write
 
-__all__ = ["NECSA_ONLY", "TrainConfig", "train", "resume", "build_core", "load_config", "parse_score_range"]
+__all__ = [
+    "ALGOS",
+    "DEVICES",
+    "MEASURES",
+    "MODES",
+    "NECSA_ONLY",
+    "REVISIONS",
+    "TrainConfig",
+    "build_core",
+    "is_finished",
+    "load_config",
+    "parse_score_range",
+    "resume",
+    "settings_diff",
+    "train",
+]
+
+Algo = Literal["td3", "ddpg", "dqn", "rainbow", "drqv2"]
+Mode = Literal["state_action", "state", "hidden"]
+Revision = Literal["episode", "sample"]
+Measure = Literal["returns", "q"]
+Device = Literal["auto", "cpu", "cuda"]
+
+ALGOS: tuple[str, ...] = typing.get_args(Algo)  # the CLI's choices come from these
+MODES: tuple[str, ...] = typing.get_args(Mode)
+REVISIONS: tuple[str, ...] = typing.get_args(Revision)
+MEASURES: tuple[str, ...] = typing.get_args(Measure)
+DEVICES: tuple[str, ...] = typing.get_args(Device)
+PIXEL_ALGOS = {"dqn": "Atari", "rainbow": "Atari", "drqv2": "DMControl"}  # the rest are for state vectors
 
 # TrainConfig settings that only a NECSA run has: a sweep does not cross them for the baselines, and a
 # report does not tell baseline runs apart by them
@@ -42,7 +69,7 @@ NECSA_ONLY = (
 )  # fmt: skip
 
 # settings that may change when a run is resumed (they do not change what is computed)
-RESUME_OVERRIDES = ("quiet", "threads")
+RESUME_OVERRIDES = ("quiet", "threads", "device")
 
 # backbone settings per algorithm (SPEC section 8): the authors' TD3 for MuJoCo; for DQN and Rainbow the
 # authors' Atari settings (lr 1e-4, n-step 3, target update 500, batch 32, buffer 100k) with one
@@ -50,31 +77,22 @@ RESUME_OVERRIDES = ("quiet", "threads")
 # the authors' 1M-step schedule would leave a 100k-step run almost random
 BACKBONE_DEFAULTS: dict[str, dict] = {
     "td3": dict(learning_rate=3e-4, batch_size=256, buffer_size=1_000_000, learning_starts=10_000, train_freq=1,
-                mode="state_action"),
+                mode="state_action", tau=0.005),
     "ddpg": dict(learning_rate=3e-4, batch_size=256, buffer_size=1_000_000, learning_starts=10_000, train_freq=1,
-                 mode="state_action"),
+                 mode="state_action", tau=0.005),
     "dqn": dict(learning_rate=1e-4, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=4,
-                n_steps=3, target_update=500, mode="hidden"),
+                n_steps=3, target_update=500, mode="hidden", tau=0.005),
     # Rainbow: the authors' lr 6.25e-5 and one update per 10 env steps (10 envs, 0.1 update per step)
     "rainbow": dict(learning_rate=6.25e-5, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=10,
-                    n_steps=3, target_update=500, mode="hidden"),
+                    n_steps=3, target_update=500, mode="hidden", tau=0.005),
+    # DrQ-v2 (Yarats et al. 2021), counted in frames (action repeat 2): 4000 seed frames, an update every
+    # 2 frames, n-step 3, lr 1e-4, batch 256, tau 0.01; the buffer holds 250k agent steps (500k frames:
+    # the paper's budget) as single 84x84 frames, 5.3 GB when full; exploration std 1 -> 0.1 over 200k
+    # frames (their "easy" tasks; 1M for the "medium" cheetah-run)
+    "drqv2": dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000, train_freq=2,
+                  n_steps=3, mode="hidden", tau=0.01),
 }  # fmt: skip
-EVAL_EPSILON = 0.005  # Atari evaluation: epsilon-greedy, as the authors' eps_test
-HIDDEN_FEATURES = 64  # HiddenFeatures' width (the authors' Linear(3136, 64) + Sigmoid)
-
-EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
-EPISODE_COLUMNS = [
-    "step",
-    "raw_return",
-    "revised_return",
-    "length",
-    "patterns",
-    "mean_score",
-    "hit_rate",
-    "mean_abs_delta",
-    "mean_delta",
-    "positive_fraction",
-]
+DRQV2_MEDIUM = ("cheetah-run",)  # DrQ-v2's "medium" tasks among the presets: a longer exploration schedule
 
 
 @dataclass
@@ -87,7 +105,7 @@ class TrainConfig:
     """
 
     env: str
-    algo: str = "td3"
+    algo: Algo = "td3"
     seed: int = 0
     steps: int = 100_000
     out: str | None = None
@@ -96,9 +114,9 @@ class TrainConfig:
     grid: int | None = None
     order: int | None = None
     epsilon: float | None = None
-    mode: str | None = None
-    revision: str = "episode"
-    measure: str = "returns"
+    mode: Mode | None = None
+    revision: Revision = "episode"
+    measure: Measure = "returns"
     projection_dim: int | str | None = None  # an integer, "auto" (SPEC 12) or None (the preset's)
     target_hit_rate: float = 0.2  # SPEC 12, with projection_dim "auto"
     calibration_steps: int | None = None  # SPEC 12; None: the backbone's random start steps
@@ -120,12 +138,13 @@ class TrainConfig:
     train_freq: int | None = None  # env steps per gradient step
     n_steps: int | None = None  # n-step returns (DQN)
     target_update: int | None = None  # env steps between target network updates (DQN)
-    exploration_steps: int | None = None  # DQN: epsilon-greedy 1 -> 0.05 over these steps
+    exploration_steps: int | None = None  # DQN: epsilon 1 -> 0.05 over these steps; DrQ-v2: std 1 -> 0.1
     gamma: float = 0.99
-    tau: float = 0.005
+    tau: float | None = None  # target networks' update rate (0.005; DrQ-v2 0.01)
     exploration_noise: float = 0.1
     checkpoint_every: int = 10_000
     threads: int = 1
+    device: Device = "auto"  # torch device of the networks (SB3, DrQ-v2); auto: CUDA where there is one
     quiet: bool = False
 
     def resolved(self) -> TrainConfig:
@@ -134,6 +153,9 @@ class TrainConfig:
         values = dict(BACKBONE_DEFAULTS[self.algo])
         if self.algo in ("dqn", "rainbow"):
             values["exploration_steps"] = min(1_000_000, max(1, self.steps // 10))
+        if self.algo == "drqv2":
+            medium = any(self.env == f"dm_control/{t}-v0" for t in DRQV2_MEDIUM)
+            values["exploration_steps"] = 1_000_000 if medium else 200_000
         preset = get_preset(self.env, self.preset)
         values["order"] = preset.order if preset else 3
         if self.score_range is not None:  # one spelling per range, so that runs group and name alike
@@ -151,20 +173,21 @@ class TrainConfig:
     def validate(self) -> None:
         """Check the settings before anything is trained; messages say what to change."""
         self._check_types()
-        if self.algo not in BACKBONE_DEFAULTS:
-            raise ValueError(f"--algo must be one of {', '.join(BACKBONE_DEFAULTS)}, got {self.algo!r}")
-        atari = is_atari(self.env)
-        if atari != (self.algo in ("dqn", "rainbow")):
+        kind = "Atari" if is_atari(self.env) else "DMControl" if is_dmc(self.env) else None
+        pixels = PIXEL_ALGOS.get(self.algo)
+        if kind != pixels:
+            algos = " or ".join(a for a, k in PIXEL_ALGOS.items() if k == kind) or "td3 or ddpg"
+            what = f"{self.env} is {'an Atari game' if kind == 'Atari' else 'a DMControl task from pixels'}"
             raise ValueError(
-                f"{self.env} is an Atari game: use --algo dqn or rainbow"
-                if atari
-                else f"--algo {self.algo} is for Atari games (ALE/Breakout-v5...): use td3 or ddpg on {self.env}"
+                f"{what}: use --algo {algos}"
+                if kind
+                else f"--algo {self.algo} is for {pixels} (pixels): use td3 or ddpg on {self.env}"
             )
-        if self.mode is not None and atari != (self.mode == "hidden"):
+        if self.mode is not None and (kind is not None) != (self.mode == "hidden"):
             raise ValueError(
-                "Atari runs abstract hidden features: use --mode hidden (the default)"
-                if atari
-                else f"--mode hidden needs pixels (Atari); use state_action or state on {self.env}"
+                f"{kind} runs abstract hidden features: use --mode hidden (the default)"
+                if kind
+                else f"--mode hidden needs pixels (Atari, DMControl); use state_action or state on {self.env}"
             )
         for name in ("learning_starts", "batch_size", "buffer_size", "train_freq", "n_steps", "target_update"):
             v = getattr(self, name)
@@ -180,18 +203,14 @@ class TrainConfig:
             raise ValueError("--eval-every and --eval-episodes must be >= 1")
         if self.checkpoint_every < 0:
             raise ValueError(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {self.checkpoint_every}")
-        if self.mode not in (None, "state_action", "state", "hidden"):
-            raise ValueError(f"--mode must be state_action, state or hidden, got {self.mode!r}")
-        if self.revision not in ("episode", "sample"):
-            raise ValueError(f"--revision must be episode or sample, got {self.revision!r}")
-        if self.measure not in ("returns", "q"):
-            raise ValueError(f"--measure must be returns or q, got {self.measure!r}")
-        if self.measure == "q" and atari:
+        if self.measure == "q" and self.algo not in ("td3", "ddpg"):
             raise ValueError("--measure q needs a critic Q(s, a): it is for td3 and ddpg")
         if self.revision == "sample" and (self.n_steps or 1) > 1:
             raise ValueError("--revision sample works with 1-step returns only: add --n-steps 1 or use episode")
-        if self.revision == "sample" and self.algo == "rainbow":
-            raise ValueError("--revision sample is not supported with rainbow (Tianshou): use --revision episode")
+        if self.device == "cuda" and self.algo == "rainbow":
+            raise ValueError("--device cuda is not supported with rainbow (its runs use the CPU): use --device cpu")
+        if self.revision == "sample" and self.algo in ("rainbow", "drqv2"):
+            raise ValueError(f"--revision sample is not supported with {self.algo}: use --revision episode")
         if self.epsilon is not None and not (math.isfinite(self.epsilon) and self.epsilon >= 0):
             raise ValueError(f"--epsilon must be a finite number >= 0, got {self.epsilon}")
         if self.bounds is not None and not (math.isfinite(self.bounds) and self.bounds > 0):
@@ -230,19 +249,24 @@ class TrainConfig:
 
     def _check_types(self) -> None:
         """Every setting has its declared type (a TOML file or a caller can give anything), and numbers are finite."""
+        hints = typing.get_type_hints(TrainConfig)
         for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            kinds = [k.strip() for k in str(f.type).split("|")]
-            ok = (v is None and "None" in kinds) or (isinstance(v, bool) and "bool" in kinds)
-            ok = ok or (not isinstance(v, bool) and isinstance(v, int) and ("int" in kinds or "float" in kinds))
-            ok = ok or (isinstance(v, float) and "float" in kinds) or (isinstance(v, str) and "str" in kinds)
+            v, hint = getattr(self, f.name), hints[f.name]
+            kinds = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+            flag = "--" + f.name.replace("_", "-")
+            choices = [c for k in kinds if typing.get_origin(k) is Literal for c in typing.get_args(k)]
+            if choices and not (isinstance(v, str) and v in choices) and not (v is None and type(None) in kinds):
+                raise ValueError(f"{flag} must be one of {', '.join(choices)}, got {v!r}")
+            ok = bool(choices) or (v is None and type(None) in kinds) or (isinstance(v, bool) and bool in kinds)
+            ok = ok or (not isinstance(v, bool) and isinstance(v, int) and (int in kinds or float in kinds))
+            ok = ok or (isinstance(v, float) and float in kinds) or (isinstance(v, str) and str in kinds)
             ok = ok or (
-                isinstance(v, tuple) and any(k.startswith("tuple") for k in kinds)
+                isinstance(v, tuple) and any(typing.get_origin(k) is tuple for k in kinds)
                 and all(isinstance(e, int) and not isinstance(e, bool) and e >= 1 for e in v) and len(v) >= 1
             )  # fmt: skip
-            flag = "--" + f.name.replace("_", "-")
             if not ok:
-                wanted = " or ".join(kinds).replace("tuple[int, ...]", "positive integers")
+                names = {bool: "bool", int: "int", float: "float", str: "str", type(None): "None"}
+                wanted = " or ".join(names.get(k, "positive integers") for k in kinds)
                 raise ValueError(f"{flag} must be {wanted}, got {v!r}")
             if isinstance(v, float) and not math.isfinite(v):
                 raise ValueError(f"{flag} must be a finite number, got {v!r}")
@@ -254,7 +278,7 @@ class TrainConfig:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
         for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
             v = getattr(self, name)
-            if not lo < v <= hi:
+            if v is not None and not lo < v <= hi:
                 raise ValueError(f"--{name} must be in ({lo:g}, {hi:g}], got {v}")
         if self.learning_rate is not None and not self.learning_rate > 0:
             raise ValueError(f"--learning-rate must be > 0, got {self.learning_rate}")
@@ -292,18 +316,6 @@ def parse_score_range(text: str) -> tuple[float, float] | None:
     return lo, hi
 
 
-def make_env(env_id: str, training: bool = True):
-    """The task's env: a MuJoCo (or any Gymnasium) env as registered, Atari preprocessed (``atari.py``)."""
-    import gymnasium as gym
-
-    if is_atari(env_id):
-        return make_atari_env(env_id, training)
-    try:
-        return gym.make(env_id)
-    except gym.error.Error as e:
-        raise ValueError(f"unknown env {env_id!r} ({e}); MuJoCo tasks are named like Hopper-v5") from None
-
-
 def build_core(config: TrainConfig, env) -> Necsa:
     """The NECSA core for this run: preset, then the config's overrides (SPEC section 8)."""
     config = config.resolved()
@@ -320,6 +332,10 @@ def build_core(config: TrainConfig, env) -> Necsa:
                     form=config.form, gamma=config.gamma, backoff=config.backoff, prior=config.prior,
                     target_hit_rate=config.target_hit_rate, capacity=config.memory_capacity,
                     calibration_steps=config.calibration_steps or 10_000)  # fmt: skip
+    if config.mode == "hidden" and config.algo == "drqv2":  # the actor trunk: 50 values in [-1, 1] (LayerNorm, Tanh)
+        from necsa.experiments.drqv2 import FEATURE_DIM
+
+        return Necsa(-np.ones(FEATURE_DIM), np.ones(FEATURE_DIM), **settings)
     if config.mode == "hidden":  # HiddenFeatures: 64 values in [0, 1]
         return Necsa(np.zeros(HIDDEN_FEATURES), np.ones(HIDDEN_FEATURES), **settings)
     obs_space, act_space = env.observation_space, env.action_space
@@ -346,51 +362,6 @@ def build_core(config: TrainConfig, env) -> Necsa:
     else:
         low, high = obs_low, obs_high
     return Necsa(low, high, **settings)
-
-
-class _CsvLog:
-    """Append rows to a CSV file, flushed after each row.
-
-    A file that exists already keeps its own header: a run resumed by a newer version that logs
-    more columns goes on writing the columns the file has, so that every row fits its header.
-    """
-
-    def __init__(self, path: Path, columns: list[str]) -> None:
-        header = None
-        if path.exists() and path.stat().st_size:
-            with path.open(newline="") as f:
-                header = f.readline().rstrip("\n").split(",")
-            missing = sorted(set(header) - set(columns))
-            if missing:
-                raise ValueError(f"{path}: its columns {', '.join(missing)} are not ones this necsa logs")
-        self._f = path.open("a", newline="")
-        self._w = csv.writer(self._f, lineterminator="\n")
-        self.columns = header or columns
-        if header is None:
-            self._w.writerow(columns)
-            self._f.flush()
-
-    def write(self, row: dict) -> None:
-        self._w.writerow([row[c] for c in self.columns])
-        self._f.flush()
-
-    def close(self) -> None:
-        self._f.close()
-
-
-def _versions() -> dict:
-    import gymnasium
-    import stable_baselines3
-    import torch
-
-    return {
-        "necsa": __version__,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "torch": torch.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-        "gymnasium": gymnasium.__version__,
-    }
 
 
 def load_config(run_dir: str | os.PathLike) -> TrainConfig:
@@ -424,7 +395,7 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
 # files a sweep puts into a run directory before the run starts (they do not make it a run)
 SWEEP_FILES = frozenset({".lock", "error.txt", "log.txt"})
 # settings that never go into a run's identity (how it is shown, not what it computes)
-BOOKKEEPING = ("out", "quiet", "threads")
+BOOKKEEPING = ("out", "quiet", "threads", "device")
 
 
 def settings_diff(a: TrainConfig, b: TrainConfig) -> list[str]:
@@ -490,287 +461,28 @@ def resume(run_dir: str | os.PathLike, **overrides) -> Path:
     return _run(config, resume=True)
 
 
-def _truncate_csv(path: Path, rows: int) -> None:
-    """Keep the header and the first ``rows`` rows (atomically)."""
-    lines = []
-    if path.exists():
-        with path.open(newline="") as f:
-            lines = f.readlines()
-    atomic_write(path, "".join(lines[: rows + 1]))
-
-
-def _count_rows(path: Path) -> int:
-    with path.open() as f:
-        return sum(1 for _ in f) - 1
-
-
-def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
-    """The SB3 algorithm of the run, with the NECSA replay buffer when NECSA is on."""
-    import torch
-    from stable_baselines3 import DDPG, DQN, TD3
-    from stable_baselines3.common.noise import NormalActionNoise
-
-    from necsa.adapters.sb3 import NecsaNStepReplayBuffer, NecsaReplayBuffer
-
-    kwargs = dict(
-        learning_rate=config.learning_rate,
-        buffer_size=config.buffer_size,
-        learning_starts=config.learning_starts,
-        batch_size=config.batch_size,
-        gamma=config.gamma,
-        train_freq=config.train_freq,
-        gradient_steps=1,
-        tensorboard_log=str(run_dir / "tb"),
-        seed=config.seed,
-        device="cpu",
-        verbose=0,
-    )
-    buffer_kwargs = {}
-    if core is not None:
-        buffer_kwargs = dict(necsa=core, mode=config.mode, revision=config.revision, measure=config.measure)
-    if config.algo == "dqn":
-        n_steps = config.n_steps
-        if core is not None:
-            kwargs["replay_buffer_class"] = NecsaNStepReplayBuffer if n_steps > 1 else NecsaReplayBuffer
-            kwargs["replay_buffer_kwargs"] = dict(
-                buffer_kwargs, **({"n_steps": n_steps, "gamma": config.gamma} if n_steps > 1 else {})
-            )
-        else:
-            kwargs["n_steps"] = n_steps
-        model = DQN(
-            "CnnPolicy",
-            env,
-            target_update_interval=config.target_update,
-            exploration_fraction=config.exploration_steps / config.steps,
-            exploration_initial_eps=1.0,
-            exploration_final_eps=0.05,
-            **kwargs,
-        )
-        if core is not None:
-            from necsa.adapters.features import HiddenFeatures
-
-            trunk = model.q_net.features_extractor.cnn
-            with torch.no_grad():
-                in_dim = int(trunk(torch.zeros(1, *env.observation_space.shape)).shape[1])
-            model.replay_buffer.feature_fn = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=config.seed)
-        return model
-    n_act = int(np.prod(env.action_space.shape))
-    kwargs.update(
-        tau=config.tau,
-        action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
-        policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
-    )
-    if core is not None:
-        kwargs["replay_buffer_class"] = NecsaReplayBuffer
-        kwargs["replay_buffer_kwargs"] = buffer_kwargs
-    if config.algo == "td3":
-        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, **kwargs)
-    else:
-        model = DDPG("MlpPolicy", env, **kwargs)
-    if core is not None and config.measure == "q":
-
-        def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                obs = torch.as_tensor(observations, dtype=torch.float32)
-                act = torch.as_tensor(actions, dtype=torch.float32)
-                return model.critic.q1_forward(obs, act).numpy().reshape(-1)
-
-        model.replay_buffer.value_fn = q_values
-    return model
-
-
-def _start_run(config: TrainConfig, core: Necsa | None, resume: bool) -> tuple[Path, Path | None]:
-    """The run directory and the checkpoint to resume from (None: start at step 0, config.json written)."""
-    from necsa.experiments.checkpoint import latest_checkpoint
-
-    run_dir = config.run_dir
-    checkpoint = latest_checkpoint(run_dir) if resume else None
-    if resume and checkpoint is None:
-        print(f"{run_dir} has no checkpoint yet: starting it again from step 0", flush=True)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if checkpoint is None:
-        record = dataclasses.asdict(config)
-        record["necsa_core"] = core.config.to_dict() if core else None
-        record["versions"] = _versions()
-        atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
-        for name in ("eval.csv", "episodes.csv"):
-            (run_dir / name).unlink(missing_ok=True)
-    return run_dir, checkpoint
-
-
-def record_calibration(run_dir: Path, core: Necsa | None, state: dict) -> None:
-    """Once an ``auto`` abstraction has chosen (SPEC 12): ``config.json`` gains ``calibration``, the log a line."""
-    if core is None or core.calibration is None or state.get("calibration_recorded"):
-        return
-    path = run_dir / "config.json"
-    record = json.loads(path.read_text())
-    record["calibration"] = core.calibration.to_dict()
-    atomic_write(path, json.dumps(record, indent=2))
-    print(f"{run_dir.name}: auto abstraction: {core.calibration.reason}", flush=True)
-    state["calibration_recorded"] = True
-
-
-def new_run_state() -> dict:
-    """The run's own bookkeeping, saved in its checkpoints."""
-    return {
-        "last_eval": float("nan"),
-        "last_eval_step": -1,
-        "wall_seconds": 0.0,
-        "resumed_at": [],
-        "checkpoint_step": 0,
-        "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
-        "open_length": [0],
-        "calibration_recorded": False,
-    }
-
-
-def checkpoint_due(config: TrainConfig, state: dict, step: int, t0: float) -> dict | None:
-    """The bookkeeping to save if a checkpoint is due at ``step``, else None.
-
-    Steps come in chunks of ``train_freq``: a checkpoint is taken at the first chunk end past each
-    multiple of ``checkpoint_every`` (never at the last step: the finished run needs none).
-    """
-    every = config.checkpoint_every
-    if not every or step // every <= state["checkpoint_step"] // every or step >= config.steps:
-        return None
-    state["checkpoint_step"] = step
-    extra = dict(state, wall_seconds=state["wall_seconds"] + time.perf_counter() - t0)
-    extra["eval_rows"] = _count_rows(config.run_dir / "eval.csv")
-    extra["episode_rows"] = _count_rows(config.run_dir / "episodes.csv")
-    return extra
-
-
-def _finish_run(run_dir: Path, config: TrainConfig, state: dict, t0: float, core: Necsa | None, save_policy) -> Path:
-    """Write the final policy, memory and ``summary.json`` (last: it marks the run finished)."""
-    save_policy(run_dir / "policy.pt")
-    if core is not None:
-        core.save(run_dir / "necsa_memory.npz")
-    summary = {
-        "steps": config.steps,
-        "wall_seconds": state["wall_seconds"] + time.perf_counter() - t0,
-        "final_eval_mean": state["last_eval"],
-        "patterns": len(core.memory) if core else 0,
-        "resumed_at": state["resumed_at"],
-    }
-    atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
-    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
-    return run_dir
+BACKBONES = {  # algo -> (module, class): each backbone in its own file, imported when a run needs it
+    "td3": ("necsa.experiments.sb3", "SB3Backbone"),
+    "ddpg": ("necsa.experiments.sb3", "SB3Backbone"),
+    "dqn": ("necsa.experiments.sb3", "SB3Backbone"),
+    "rainbow": ("necsa.experiments.rainbow", "RainbowBackbone"),
+    "drqv2": ("necsa.experiments.drqv2", "DrQv2Backbone"),
+}
 
 
 def _run(config: TrainConfig, resume: bool) -> Path:
-    if config.algo == "rainbow":
-        from necsa.experiments.rainbow import run_rainbow
+    import importlib
 
-        return run_rainbow(config, resume)
     import torch
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-    from tqdm import tqdm
 
-    from necsa.experiments.checkpoint import check_env_savable, load_checkpoint, save_checkpoint
+    from necsa.experiments.run import execute
 
     torch.set_num_threads(config.threads)
-    atari = is_atari(config.env)
-    # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
-    env = make_env(config.env, training=True) if atari else Monitor(make_env(config.env))
-    eval_env = make_env(config.env, training=False) if atari else Monitor(make_env(config.env))
-    if config.checkpoint_every:
-        check_env_savable(env)
-    core = build_core(config, env) if config.necsa else None
-    run_dir, checkpoint = _start_run(config, core, resume)
-    model = _build_model(config, env, core, run_dir)
-    eval_env.reset(seed=config.seed + 10_000)
-    state = new_run_state()
-    if checkpoint is not None:
-        state.update(load_checkpoint(checkpoint, model, env, eval_env, core))
-        state["resumed_at"] = [*state["resumed_at"], model.num_timesteps]
-        _truncate_csv(run_dir / "eval.csv", state.pop("eval_rows"))
-        _truncate_csv(run_dir / "episodes.csv", state.pop("episode_rows"))
-    eval_log = _CsvLog(run_dir / "eval.csv", EVAL_COLUMNS)
-    episode_log = _CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
-    start_step = model.num_timesteps
-    bar = tqdm(
-        total=config.steps,
-        initial=start_step,
-        disable=config.quiet,
-        unit="step",
-        dynamic_ncols=True,
-        desc=run_dir.name,
-    )
-    t0 = time.perf_counter()
-
-    def evaluate(step: int) -> None:
-        if atari:  # epsilon-greedy 0.005 as the authors: a greedy policy can stall a game (no FIRE)
-            rate, model.exploration_rate = model.exploration_rate, EVAL_EPSILON
-        returns, _ = evaluate_policy(
-            model, eval_env, n_eval_episodes=config.eval_episodes, deterministic=not atari, return_episode_rewards=True
-        )
-        if atari:
-            model.exploration_rate = rate
-        r = np.asarray(returns, dtype=np.float64)
-        eval_log.write({"step": step, "mean": r.mean(), "std": r.std(), "min": r.min(), "max": r.max()})
-        model.logger.record("eval/mean_return", float(r.mean()))
-        state["last_eval"], state["last_eval_step"] = float(r.mean()), step
-
-    class Logger(BaseCallback):
-        def _on_training_start(self) -> None:
-            # a checkpoint is taken before its step's gradient update: do that update first
-            if checkpoint is not None and self.model.num_timesteps > self.model.learning_starts:
-                self.model.train(batch_size=self.model.batch_size, gradient_steps=1)
-
-        def _on_rollout_end(self) -> None:
-            # SB3 stores a step's transition after on_step, so NECSA's finished episodes are
-            # collected here, once the rollout (train_freq steps) is in the buffer
-            step = self.num_timesteps
-            if core is not None:
-                buf = self.model.replay_buffer
-                for rec in buf.pop_finished():
-                    row = dataclasses.asdict(rec)
-                    row["step"] = step - (buf.n_adds - rec.added) * buf.n_envs  # the step the episode ended
-                    episode_log.write(row)
-                    self.logger.record("necsa/patterns", rec.patterns)
-                    self.logger.record("necsa/hit_rate", rec.hit_rate)
-                    self.logger.record("necsa/mean_abs_delta", rec.mean_abs_delta)
-            record_calibration(run_dir, core, state)
-            extra = checkpoint_due(config, state, step, t0)
-            if extra is not None:
-                save_checkpoint(run_dir, self.model, env, eval_env, core, extra)
-
-        def _on_step(self) -> bool:
-            step = self.num_timesteps
-            if core is None:  # the learner's episodes, as a NECSA buffer would see them (Atari: lives)
-                rewards, dones = self.locals["rewards"], self.locals["dones"]
-                for i, (r, done) in enumerate(zip(rewards, dones, strict=True)):
-                    state["open_return"][i] += float(r)
-                    state["open_length"][i] += 1
-                    if done:
-                        rec = EpisodeRecord.plain(state["open_return"][i], state["open_length"][i], env=i)
-                        episode_log.write(dict(dataclasses.asdict(rec), step=step))
-                        state["open_return"][i], state["open_length"][i] = 0.0, 0
-            if step % config.eval_every == 0:
-                evaluate(step)
-            bar.update(1)
-            if step % 100 == 0 or step == config.steps:
-                post = {"eval": f"{state['last_eval']:.1f}"}
-                if core is not None:
-                    post["patterns"] = len(core.memory)
-                bar.set_postfix(post, refresh=False)
-            return True
-
-    try:
-        model.learn(
-            total_timesteps=config.steps - start_step,
-            callback=Logger(),
-            tb_log_name="run",
-            reset_num_timesteps=checkpoint is None,
-            progress_bar=False,
-        )
-        if state["last_eval_step"] != config.steps:
-            evaluate(config.steps)
-    finally:
-        bar.close()
-        eval_log.close()
-        episode_log.close()
-    model.policy.set_training_mode(False)
-    return _finish_run(run_dir, config, state, t0, core, lambda path: torch.save(model.policy.state_dict(), path))
+    core = None
+    if config.necsa:
+        probe = None if config.mode == "hidden" else make_env(config.env)  # the spaces the core grids
+        core = build_core(config, probe)
+        if probe is not None:
+            probe.close()
+    module, name = BACKBONES[config.algo]
+    return execute(config, getattr(importlib.import_module(module), name), core, resume)

@@ -1,0 +1,29 @@
+"""The task's env for a run, by its Gymnasium id: MuJoCo (or any registered Gymnasium env) as it is,
+Atari preprocessed (``atari.py``), DMControl from pixels (``dmc.py``)."""
+
+from __future__ import annotations
+
+from necsa.experiments.atari import is_atari, make_atari_env
+
+__all__ = ["is_atari", "is_dmc", "make_env"]
+
+
+def is_dmc(env_id: str) -> bool:
+    """Whether an env id names a DMControl task (``dm_control/<domain>-<task>-v0``)."""
+    return env_id.startswith("dm_control/")
+
+
+def make_env(env_id: str, training: bool = True):
+    """The task's env; ``training`` selects Atari's episodic lives and reward clipping."""
+    import gymnasium as gym
+
+    if is_atari(env_id):
+        return make_atari_env(env_id, training)
+    if is_dmc(env_id):
+        from necsa.experiments.dmc import make_dmc_env
+
+        return make_dmc_env(env_id)
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as e:
+        raise ValueError(f"unknown env {env_id!r} ({e}); MuJoCo tasks are named like Hopper-v5") from None

@@ -1,0 +1,126 @@
+"""``necsa report``: paper-style tables, learning curves, aggregate statistics and ablations from run directories.
+
+Every directory under the given root that holds ``config.json`` and ``eval.csv`` is a run (a
+``necsa train`` or ``necsa sweep`` run, finished or not: unfinished runs are left out unless
+``include_unfinished``). Runs are grouped by task and *method*: ``NECSA-TD3``, ``TD3``... with the
+settings in which a run differs from the other runs of its kind, e.g. ``NECSA-TD3 (order=1)``.
+
+Per task and method, over seeds (std with ddof=1, 0 for one seed):
+
+- ``max``: the maximum of the seed-averaged curve (the TD3 paper's convention), with the std over
+  seeds at that evaluation;
+- ``final``: each seed's mean of its last 3 evaluations;
+- ``at:B``: each seed's evaluation at step B (the last one at or before B; missing when a run's
+  curve does not reach B);
+- ``auc``: each seed's mean over all its evaluations (area under the curve per step).
+
+Aggregates use rliable (stratified bootstrap, 95% intervals) on the normalised final returns:
+``(score - random) / (reference - random)``; ``random`` is the mean return of the uniformly random
+episodes at the start of the runs (the ``learning_starts`` phase, ``episodes.csv``) and
+``reference`` is TD3 at 1M steps from ``shared/ANCHORS.md`` (``normalize="anchors"``) or the
+backbone's own mean final return in these runs (``normalize="runs"``).
+
+The package: ``runs`` (reading run directories), ``statistics``, ``plots`` and ``tables``;
+:func:`write_report` puts them together.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from necsa.experiments.report.plots import plot_ablations, plot_aggregates, plot_curves, plot_density
+from necsa.experiments.report.runs import DIAGNOSTICS, Run, episode_diagnostics, load_runs, method_labels, read_rows
+from necsa.experiments.report.statistics import (
+    SCORES,
+    TD3_REFERENCE,
+    ablations,
+    aggregates,
+    normalized_scores,
+    parse_budgets,
+    summarize,
+    visit_density,
+)
+from necsa.experiments.report.tables import aggregates_markdown, diagnostics_table, markdown_table, pm
+from necsa.io import atomic_write
+
+__all__ = [
+    "DIAGNOSTICS",
+    "SCORES",
+    "TD3_REFERENCE",
+    "Run",
+    "episode_diagnostics",
+    "load_runs",
+    "method_labels",
+    "normalized_scores",
+    "parse_budgets",
+    "read_rows",
+    "summarize",
+    "write_report",
+]
+
+
+def write_report(
+    root: str | os.PathLike,
+    out: str | os.PathLike,
+    at: list[int] = (),
+    normalize: str = "anchors",
+    reps: int = 2000,
+    include_unfinished: bool = False,
+) -> dict[str, Any]:
+    """Read the runs under ``root`` and write ``report.md``, ``report.json`` and the PNGs into ``out``."""
+    runs = load_runs(root, include_unfinished=include_unfinished)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    at = list(at)
+    cells = summarize(runs, at)
+    figures = plot_curves(runs, out, reps=reps)
+    scores, tasks, refs = normalized_scores(runs, normalize)
+    agg = aggregates(scores, reps=reps) if scores else {}
+    if scores:
+        figures += plot_aggregates(scores, agg, out, reps=reps)
+    auc_scores, _, _ = normalized_scores(runs, normalize, score="auc")
+    agg_auc = aggregates(auc_scores, reps=reps) if auc_scores else {}
+    diag = diagnostics_table(runs)
+    abl = ablations(runs)
+    figures += plot_ablations(abl, runs, out)
+    density = visit_density(runs)
+    if density:
+        figures += plot_density(density, out)
+    report = {
+        "root": str(root),
+        "runs": len(runs),
+        "unfinished_included": include_unfinished,
+        "table": [c.__dict__ for c in cells],
+        "normalization": {"method": normalize, "tasks": tasks, "per_task": refs},
+        "aggregates": agg,
+        "aggregates_mean_over_curve": agg_auc,
+        "diagnostics": diag,
+        "ablations": abl,
+        "visit_density": density,
+        "figures": [p.name for p in figures],
+    }
+    atomic_write(out / "report.json", json.dumps(report, indent=2))
+    md = [f"# NECSA report: {root}\n\n", f"{len(runs)} runs. Returns are evaluation returns (mean over episodes).\n\n"]
+    md.append(markdown_table(cells, at))
+    for name, a, sc in (("final return", agg, scores), ("mean over the curve", agg_auc, auc_scores)):
+        if a:
+            md.append(aggregates_markdown(a, sc, f"normalised {name}, {normalize}", tasks))
+    if diag:
+        md.append(
+            "\n## What NECSA did (episodes after learning starts, length-weighted, mean +- std over seeds)\n\n"
+            "| task | method | " + " | ".join(DIAGNOSTICS.values()) + " |\n|---|---|" + "---|" * len(DIAGNOSTICS) + "\n"
+        )
+        for d in diag:
+            md.append(f"| {d['env']} | {d['method']} | " + " | ".join(pm(d[k], 3) for k in DIAGNOSTICS) + " |\n")
+    if density:
+        md.append(
+            "\n## Pattern visit density\n\n| task | order | runs | patterns | visited once |\n|---|---|---|---|---|\n"
+        )
+        for d in density:
+            md.append(f"| {d['env']} | {d['order']} | {d['runs']} | {d['patterns']:.0f} | {d['visited_once']:.0f} |\n")
+    md.append("\n" + "\n".join(f"![{p.stem}]({p.name})" for p in figures) + "\n")
+    atomic_write(out / "report.md", "".join(md))
+    return report

@@ -1,0 +1,142 @@
+"""The figures of ``necsa report`` (matplotlib, Agg): learning curves, aggregates, ablations, visit density."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from necsa.experiments.report.runs import Run, by_method, file_name, fmt_value
+from necsa.experiments.report.statistics import bootstrap_band, common_curves
+
+__all__ = ["plot_curves", "plot_aggregates", "plot_ablations", "plot_density"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
+    """One PNG per task: the seed-mean curve of each method with a 95% bootstrap band over seeds."""
+    plt = _plt()
+    paths = []
+    by_env: dict[str, dict[str, list[Run]]] = defaultdict(dict)
+    for (env, method), group in by_method(runs).items():
+        by_env[env][method] = group
+    for env, methods in by_env.items():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for method, group in methods.items():
+            steps, curves = common_curves(group)
+            lo, hi = bootstrap_band(curves, reps)
+            (line,) = ax.plot(steps, curves.mean(axis=0), label=f"{method} (n={len(group)})")
+            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+        units = {r.unit for group in methods.values() for r in group}
+        ax.set_xlabel("environment frames" if units == {"frame"} else "environment steps")
+        ax.set_ylabel("evaluation return")
+        ax.set_title(f"{env} (mean over seeds, 95% bootstrap CI)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = out / f"curves_{file_name(env)}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_aggregates(scores: dict[str, np.ndarray], agg: dict, out: Path, reps: int = 2000) -> list[Path]:
+    """Interval estimates of IQM and mean, and the performance profile with its bands."""
+    from rliable import library as rly
+    from rliable import plot_utils
+
+    plt = _plt()
+    methods = sorted(scores)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 0.6 * len(methods) + 1.5))
+    for ax, name in zip(axes, ("iqm", "mean"), strict=True):
+        for i, m in enumerate(methods):
+            lo, hi = agg[m][f"{name}_ci"]
+            ax.plot([lo, hi], [i, i], linewidth=6, alpha=0.6)
+            ax.plot([agg[m][name]], [i], "k|", markersize=14)
+        ax.set_yticks(range(len(methods)), methods if name == "iqm" else [""] * len(methods))
+        ax.set_title(f"{name.upper()} of normalised final return (95% CI)")
+        ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    p1 = out / "aggregates.png"
+    fig.savefig(p1, dpi=100)
+    plt.close(fig)
+
+    top = max(1.0, max(float(s.max()) for s in scores.values()))
+    taus = np.linspace(min(0.0, min(float(s.min()) for s in scores.values())), top * 1.05, 81)
+    profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
+    from matplotlib.lines import Line2D
+
+    colors = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(methods)}
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_utils.plot_performance_profiles(
+        profiles, taus, performance_profile_cis=cis, colors=colors, xlabel="normalised score (tau)", ax=ax
+    )
+    ax.legend([Line2D([0], [0], color=colors[m], linewidth=2) for m in methods], methods, fontsize=8)
+    fig.tight_layout()
+    p2 = out / "performance_profile.png"
+    fig.savefig(p2, dpi=100)
+    plt.close(fig)
+    return [p1, p2]
+
+
+def plot_ablations(abl: list[dict[str, Any]], runs: list[Run], out: Path) -> list[Path]:
+    plt = _plt()
+    paths = []
+    for a in abl:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        xs = [fmt_value(p["value"]) for p in a["points"]]
+        for name, offset in (("final", -0.1), ("auc", 0.1)):
+            ys = [p[name]["mean"] for p in a["points"]]
+            es = [p[name]["std"] for p in a["points"]]
+            ax.errorbar(np.arange(len(xs)) + offset, ys, yerr=es, fmt="o", capsize=4, label=name)
+        base = [r.final() for r in runs if r.env == a["env"] and not r.config.get("necsa", True)]
+        if base:
+            ax.axhline(float(np.mean(base)), color="grey", linestyle="--", label="baseline final")
+        ax.set_xticks(range(len(xs)), xs)
+        ax.set_xlabel(a["setting"])
+        ax.set_ylabel("evaluation return (mean +- std over seeds)")
+        ax.set_title(f"{a['env']}: NECSA against {a['setting']}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"ablation_{file_name(a['env'])}_{a['setting']}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_density(density: list[dict[str, Any]], out: Path) -> list[Path]:
+    plt = _plt()
+    paths = []
+    for env in sorted({d["env"] for d in density}):
+        rows = [d for d in density if d["env"] == env]
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        width = 0.8 / len(rows)
+        for i, d in enumerate(rows):
+            h = np.asarray(d["histogram"])
+            x = np.arange(1, h.size + 1) + (i - (len(rows) - 1) / 2) * width
+            ax.bar(x, h, width=width, label=f"order {d['order']} ({d['patterns']:.0f} patterns)")
+        n = len(rows[0]["histogram"])
+        ax.set_xticks(range(1, n + 1), [str(i) for i in range(1, n)] + [f">={n}"])
+        ax.set_yscale("log")
+        ax.set_xlabel("visits of a pattern")
+        ax.set_ylabel("patterns (mean over seeds)")
+        ax.set_title(f"{env}: pattern visit density")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"density_{file_name(env)}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths

@@ -1,0 +1,285 @@
+"""Reading run directories for ``necsa report``: runs, their settings, and the method each belongs to.
+
+Every directory under the given root that holds ``config.json`` and ``eval.csv`` is a run (a
+``necsa train`` or ``necsa sweep`` run, finished or not: unfinished runs are left out unless
+``include_unfinished``). Runs are grouped by task and *method*: ``NECSA-TD3``, ``TD3``... with the
+settings in which a run differs from the other runs of its kind, e.g. ``NECSA-TD3 (order=1)``.
+An eval.csv whose first column is ``frame`` (DrQ-v2) counts frames rather than steps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from necsa.experiments.train import NECSA_ONLY
+
+__all__ = [
+    "NOT_METHOD",
+    "NECSA_ONLY_SET",
+    "Run",
+    "DIAGNOSTICS",
+    "episode_diagnostics",
+    "read_rows",
+    "load_runs",
+    "fmt_value",
+    "kind_of",
+    "method_labels",
+    "by_method",
+    "file_name",
+    "task_name",
+]
+
+
+# settings that do not make two runs different methods
+NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "device", "checkpoint_every", "eval_episodes"}
+
+
+NECSA_ONLY_SET = set(NECSA_ONLY)
+
+
+@dataclass
+class Run:
+    """One run directory, read."""
+
+    path: Path
+    config: dict[str, Any]
+    steps: np.ndarray  # evaluation steps
+    returns: np.ndarray  # mean evaluation return at each step
+    random_return: float  # mean return of the episodes before learning starts (nan if none)
+    finished: bool
+    label: str = ""
+    diagnostics: dict[str, float] = field(default_factory=dict)  # what NECSA did once learning started
+    unit: str = "step"  # what the curve counts: env steps, or frames (DrQ-v2)
+
+    @property
+    def env(self) -> str:
+        return self.config["env"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    def final(self, last: int = 3) -> float:
+        return float(self.returns[-last:].mean())
+
+    def at(self, budget: int) -> float:
+        if not self.steps.size or self.steps[-1] < budget:
+            return math.nan
+        return float(self.returns[np.searchsorted(self.steps, budget, side="right") - 1])
+
+
+DIAGNOSTICS = {  # name -> what it is, for the report's table
+    "hit_rate": "hit rate (windows found in memory, per step)",
+    "mean_delta": "mean delta per step",
+    "positive_fraction": "positive deltas (of the changed rewards)",
+    "abs_delta_to_reward": "mean abs(delta) / mean abs(reward)",
+}
+
+
+def episode_diagnostics(rows: list[dict[str, str]]) -> dict[str, float]:
+    """What NECSA did over a run's logged episodes (``episodes.csv`` rows), weighting episodes by length.
+
+    ``mean_delta`` is the mean signed reward change per step, ``abs_delta_to_reward`` the mean
+    |delta| per step over the mean |raw reward| per step (how much of the reward the revision is).
+    Runs logged before ``positive_fraction`` existed give ``nan`` for it.
+    """
+    if not rows:
+        return {}
+    length = np.array([float(r["length"]) for r in rows])
+    raw = np.array([float(r["raw_return"]) for r in rows])
+    revised = np.array([float(r["revised_return"]) for r in rows])
+    steps = length.sum()
+    if steps == 0:
+        return {}
+    mad = np.array([float(r["mean_abs_delta"]) for r in rows])
+    out = {
+        "hit_rate": float((np.array([float(r["hit_rate"]) for r in rows]) * length).sum() / steps),
+        "mean_delta": float((revised - raw).sum() / steps),
+        "abs_delta_to_reward": float((mad * length).sum() / max(np.abs(raw).sum(), 1e-12)),
+        "positive_fraction": math.nan,
+    }
+    if "positive_fraction" in rows[0]:
+        out["positive_fraction"] = float(
+            (np.array([float(r["positive_fraction"]) for r in rows]) * length).sum() / steps
+        )
+    return out
+
+
+def read_rows(path: Path, live: bool = False) -> list[dict[str, float]]:
+    """The rows of a run's CSV log as numbers, every row checked.
+
+    A row that is partial (no line end: a write in progress) or malformed (wrong number of fields,
+    a value that is not a finite number) is skipped with a warning that names the file and line
+    when it is the last line of a ``live`` (unfinished) run; anywhere else it is an error.
+    """
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: unreadable ({e})") from None
+    lines = text.split("\n")
+    complete = lines[:-1]  # a file written row by row ends with a line end
+    partial = lines[-1]
+    if not complete:
+        raise ValueError(f"{path}: no header line")
+    header = complete[0].split(",")
+    rows = []
+    for i, line in enumerate(complete[1:], start=2):
+        row = _parse_row(line, header)
+        if row is None:
+            if live and i == len(complete) and not partial:
+                warnings.warn(f"{path}, line {i}: malformed last row of a live run, skipped: {line!r}", stacklevel=2)
+                continue
+            raise ValueError(f"{path}, line {i}: malformed row {line!r} (expected {len(header)} numbers)")
+        rows.append(row)
+    if partial:
+        if not live:
+            raise ValueError(f"{path}, line {len(lines)}: partial last row {partial!r} in a finished run")
+        warnings.warn(f"{path}, line {len(lines)}: partial last row of a live run, skipped: {partial!r}", stacklevel=2)
+    return rows
+
+
+def _parse_row(line: str, header: list[str]) -> dict[str, float] | None:
+    fields = line.split(",")
+    if len(fields) != len(header):
+        return None
+    try:
+        values = [float(v) for v in fields]
+    except ValueError:
+        return None
+    if not all(math.isfinite(v) for v in values):
+        return None
+    return dict(zip(header, values, strict=True))
+
+
+def _recorded_config(run_dir: Path) -> dict[str, Any]:
+    """A run's settings as this version resolves them: runs recorded before a setting existed get its default."""
+    import dataclasses
+
+    from necsa.experiments.train import load_config
+
+    config = dataclasses.asdict(load_config(run_dir))  # checks the file, naming it when it is damaged
+    raw = json.loads((run_dir / "config.json").read_text())
+    config["hidden_sizes"] = list(config["hidden_sizes"])
+    config["necsa_core"], config["versions"] = raw.get("necsa_core"), raw.get("versions")
+    return config
+
+
+def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list[Run]:
+    """Every run directory under ``root`` (``root`` itself may be one)."""
+    root = Path(root)
+    if not root.exists():
+        raise ValueError(f"{root} does not exist")
+    runs = []
+    for cfg in sorted(root.rglob("config.json")):
+        d = cfg.parent
+        if not (d / "eval.csv").exists():
+            continue
+        finished = (d / "summary.json").exists()
+        if not finished and not include_unfinished:
+            continue
+        rows = read_rows(d / "eval.csv", live=not finished)
+        if not rows:
+            continue
+        config = _recorded_config(d)
+        unit = "frame" if "frame" in rows[0] else "step"
+        random_return = math.nan
+        diagnostics: dict[str, float] = {}
+        if (d / "episodes.csv").exists():
+            starts = int(config.get("learning_starts", 0))
+            episodes = read_rows(d / "episodes.csv", live=not finished)
+            g = [float(r["raw_return"]) for r in episodes if int(r[unit]) <= starts]
+            random_return = float(np.mean(g)) if g else math.nan
+            if config.get("necsa", True):
+                diagnostics = episode_diagnostics([r for r in episodes if int(r[unit]) > starts])
+        runs.append(
+            Run(
+                path=d,
+                config=config,
+                steps=np.array([int(r[unit]) for r in rows]),
+                returns=np.array([float(r["mean"]) for r in rows]),
+                random_return=random_return,
+                finished=finished,
+                diagnostics=diagnostics,
+                unit=unit,
+            )
+        )
+    if not runs:
+        raise ValueError(f"no finished runs under {root} (a run directory holds config.json, eval.csv, summary.json)")
+    method_labels(runs)
+    return runs
+
+
+def fmt_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if isinstance(v, list | tuple):
+        return "x".join(map(str, v))
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def kind_of(config: dict) -> str:
+    algo = str(config["algo"]).upper()
+    return f"NECSA-{algo}" if config.get("necsa", True) else algo
+
+
+def method_labels(runs: list[Run]) -> None:
+    """Set each run's ``label``: its kind (``NECSA-TD3``, ``TD3``) plus the settings that set it apart.
+
+    A setting that varies among the runs of a kind is shown where it differs from ``necsa train``'s
+    default, or on every run when none of them has the default: ``NECSA-TD3 (order=1)``.
+    """
+    import dataclasses
+
+    from necsa.experiments.train import TrainConfig
+
+    def defaults(r: Run) -> dict[str, str]:  # what `necsa train` would use for this task and backbone
+        d = dataclasses.asdict(TrainConfig(env=r.env, algo=r.config["algo"], steps=r.config["steps"]).resolved())
+        d["hidden_sizes"] = list(d["hidden_sizes"])
+        return {k: json.dumps(v) for k, v in d.items()}
+
+    kinds: dict[str, list[Run]] = defaultdict(list)
+    for r in runs:
+        kinds[kind_of(r.config)].append(r)
+    for kind, group in kinds.items():
+        necsa = group[0].config.get("necsa", True)
+        keys = sorted(
+            {k for r in group for k in r.config}
+            - NOT_METHOD
+            - {"necsa_core", "versions", "necsa", "algo"}
+            - (set() if necsa else NECSA_ONLY_SET)
+        )
+        varying = [k for k in keys if len({json.dumps(r.config.get(k)) for r in group}) > 1]
+        at_default = {k: any(json.dumps(r.config.get(k)) == defaults(r).get(k) for r in group) for k in varying}
+        for r in group:
+            d = defaults(r)
+            diff = [
+                f"{k}={fmt_value(r.config.get(k))}"
+                for k in varying
+                if not at_default[k] or json.dumps(r.config.get(k)) != d.get(k)
+            ]
+            r.label = f"{kind} ({', '.join(diff)})" if diff else kind
+
+
+def by_method(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
+    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+    for r in runs:
+        groups[(r.env, r.label)].append(r)
+    return {k: sorted(v, key=lambda r: r.seed) for k, v in sorted(groups.items())}
+
+
+def file_name(env: str) -> str:
+    """An env id as part of a file name (``ALE/Breakout-v5`` -> ``ALE_Breakout-v5``)."""
+    return env.replace("/", "_")
+
+
+def task_name(env: str) -> str:
+    return env.split("/")[-1].split("-")[0]

@@ -1,0 +1,299 @@
+"""The statistics of ``necsa report``: per task and method over seeds, and aggregates over tasks.
+
+Per task and method, over seeds (std with ddof=1, 0 for one seed):
+
+- ``max``: the maximum of the seed-averaged curve (the TD3 paper's convention), with the std over
+  seeds at that evaluation;
+- ``final``: each seed's mean of its last 3 evaluations;
+- ``at:B``: each seed's evaluation at step B (the last one at or before B; missing when a run's
+  curve does not reach B);
+- ``auc``: each seed's mean over all its evaluations (area under the curve per step).
+
+Aggregates use rliable (stratified bootstrap, 95% intervals) on the normalised final returns:
+``(score - random) / (reference - random)``; ``random`` is the mean return of the uniformly random
+episodes at the start of the runs (the ``learning_starts`` phase, ``episodes.csv``) and
+``reference`` is TD3 at 1M steps from ``shared/ANCHORS.md`` (``normalize="anchors"``) or the
+backbone's own mean final return in these runs (``normalize="runs"``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from necsa.experiments.envs import is_atari
+from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, task_name
+
+__all__ = [
+    "TD3_REFERENCE",
+    "ABLATION_KEYS",
+    "stat",
+    "common_curves",
+    "Cell",
+    "summarize",
+    "budget_label",
+    "parse_budgets",
+    "bootstrap_band",
+    "SCORES",
+    "normalized_scores",
+    "aggregates",
+    "ablations",
+    "visit_density",
+]
+
+
+# TD3 test return at 1M steps (shared/ANCHORS.md): the TD3 authors' curves (sfujim/TD3, 10 seeds),
+# Humanoid and Swimmer from Tianshou's TD3 benchmark (10 seeds), which the TD3 authors do not report.
+TD3_REFERENCE = {
+    "HalfCheetah": 9567.0,
+    "Hopper": 3391.0,
+    "Walker2d": 4413.0,
+    "Ant": 4243.0,
+    "InvertedPendulum": 1000.0,
+    "InvertedDoublePendulum": 8483.0,
+    "Reacher": -4.2,
+    "Humanoid": 5043.0,
+    "Swimmer": 96.0,
+}
+
+
+ABLATION_KEYS = ("order", "mode", "grid", "epsilon", "revision", "algo", "measure", "projection_dim")
+
+
+def stat(values: list[float]) -> dict[str, float]:
+    v = np.asarray([x for x in values if math.isfinite(x)], dtype=np.float64)
+    if not v.size:
+        return {"mean": math.nan, "std": math.nan, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0, "n": int(v.size)}
+
+
+def common_curves(group: list[Run]) -> tuple[np.ndarray, np.ndarray]:
+    """Steps common to every seed's curve and the (seeds, steps) matrix of returns on them."""
+    common = group[0].steps
+    for r in group[1:]:
+        common = np.intersect1d(common, r.steps)
+    return common, np.stack([r.returns[np.isin(r.steps, common)] for r in group])
+
+
+@dataclass
+class Cell:
+    """One row of the table: a task and a method, over seeds."""
+
+    env: str
+    method: str
+    seeds: list[int]
+    max: dict[str, float]
+    final: dict[str, float]
+    at: dict[str, dict[str, float]]
+    auc: dict[str, float]
+    runs: list[str] = field(default_factory=list)
+
+
+def summarize(runs: list[Run], at: list[int] = ()) -> list[Cell]:
+    """The table's cells, one per task and method."""
+    cells = []
+    for (env, method), group in by_method(runs).items():
+        steps, curves = common_curves(group)
+        k = int(np.argmax(curves.mean(axis=0)))
+        cells.append(
+            Cell(
+                env=env,
+                method=method,
+                seeds=[r.seed for r in group],
+                max={**stat(curves[:, k].tolist()), "step": int(steps[k])},
+                final=stat([r.final() for r in group]),
+                at={budget_label(b): stat([r.at(b) for r in group]) for b in at},
+                auc=stat([float(r.returns.mean()) for r in group]),
+                runs=[str(r.path) for r in group],
+            )
+        )
+    return cells
+
+
+def budget_label(b: int) -> str:
+    return f"{b // 1000}k" if b % 1000 == 0 else str(b)
+
+
+def parse_budgets(text: str | None) -> list[int]:
+    """``"50k,100k"`` -> [50000, 100000]."""
+    if not text:
+        return []
+    out = []
+    for part in text.split(","):
+        p = part.strip().lower()
+        try:
+            out.append(
+                int(float(p[:-1]) * 1000)
+                if p.endswith("k")
+                else int(float(p[:-1]) * 1e6)
+                if p.endswith("m")
+                else int(p)
+            )
+        except ValueError:
+            raise ValueError(f"--at {text!r}: write budgets like 50k,100k or 50000") from None
+    return out
+
+
+def bootstrap_band(curves: np.ndarray, reps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95% percentile-bootstrap interval of the mean over seeds at each step (scipy)."""
+    from scipy.stats import bootstrap
+
+    if curves.shape[0] < 2 or np.all(curves == curves[0]):
+        m = curves.mean(axis=0)
+        return m, m
+    res = bootstrap(
+        (curves,), np.mean, axis=0, n_resamples=reps, method="percentile", confidence_level=0.95, random_state=seed
+    )
+    lo, hi = res.confidence_interval
+    return np.nan_to_num(lo, nan=curves.mean(axis=0)), np.nan_to_num(hi, nan=curves.mean(axis=0))
+
+
+SCORES = {"final": Run.final, "auc": lambda r: float(r.returns.mean())}  # what is normalised and aggregated
+
+
+def normalized_scores(
+    runs: list[Run], normalize: str = "anchors", score: str = "final"
+) -> tuple[dict[str, np.ndarray], list[str], dict]:
+    """Per method a (runs, tasks) matrix of normalised scores, on the tasks every method has.
+
+    ``score``: ``final`` (the final return, mean of the last 3 evaluations) or ``auc`` (the mean
+    over the learning curve). The reference is always the baseline's (or the anchor's) final return.
+
+    Each method gets the same number of runs per task (the smallest, seeds in order), as rliable needs.
+    Tasks that cannot be normalised (no reference) are left out; ``refs[task]["skipped"]`` says why.
+    """
+    if normalize not in ("anchors", "runs"):
+        raise ValueError(f"--normalize must be anchors or runs, got {normalize!r}")
+    groups = by_method(runs)
+    methods = sorted({m for _, m in groups})
+    refs: dict[str, dict[str, Any]] = {}
+    tasks = []
+    for env in sorted({e for e, _ in groups}):
+        if not all((env, m) in groups for m in methods):
+            refs[env] = {"skipped": "not every method has runs of this task"}
+            continue
+        # Atari runs log lives with clipped rewards, not game scores: their random score is taken as 0
+        rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
+        random = float(np.mean(rnd)) if rnd else 0.0
+        if normalize == "anchors":
+            ref = TD3_REFERENCE.get(task_name(env))
+            why = "no TD3 reference return (use --normalize runs)"
+        else:
+            base = [r.final() for r in runs if r.env == env and not r.config.get("necsa", True)]
+            ref = float(np.mean(base)) if base else None
+            why = "no baseline (--necsa off) runs"
+        if ref is None or ref == random:
+            refs[env] = {"skipped": why if ref is None else "the reference return equals the random return"}
+            continue
+        refs[env] = {"random": random, "reference": ref}
+        tasks.append(env)
+    if not tasks:
+        return {}, [], refs
+    n = min(len(groups[(e, m)]) for e in tasks for m in methods)
+    scores = {}
+    for m in methods:
+        cols = []
+        for e in tasks:
+            g = np.array([SCORES[score](r) for r in groups[(e, m)][:n]])
+            cols.append((g - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
+        scores[m] = np.stack(cols, axis=1)
+    return scores, tasks, refs
+
+
+def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """IQM and mean with stratified-bootstrap 95% intervals, and P(NECSA-X > X) (rliable)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    if not scores:
+        return {}
+    warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+    rs = np.random.RandomState(seed)  # noqa: NPY002 (rliable takes a RandomState)
+    point, ci = rly.get_interval_estimates(
+        scores,
+        lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)]),
+        reps=reps,
+        random_state=rs,
+    )
+    out: dict[str, Any] = {
+        m: {
+            "iqm": float(point[m][0]),
+            "iqm_ci": [float(ci[m][0, 0]), float(ci[m][1, 0])],
+            "mean": float(point[m][1]),
+            "mean_ci": [float(ci[m][0, 1]), float(ci[m][1, 1])],
+            "runs_per_task": int(scores[m].shape[0]),
+        }
+        for m in scores
+    }
+    pairs = {}
+    for m in scores:
+        if m.startswith("NECSA-"):
+            backbone = m.split(" ")[0].removeprefix("NECSA-")
+            if backbone in scores:
+                pairs[f"{m} > {backbone}"] = (scores[m], scores[backbone])
+    if pairs:
+        p, pci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps, random_state=rs)
+        out["probability_of_improvement"] = {
+            k: {"p": float(np.ravel(p[k])[0]), "ci": np.ravel(pci[k]).astype(float).tolist()} for k in pairs
+        }
+    return out
+
+
+def ablations(runs: list[Run]) -> list[dict[str, Any]]:
+    """Groups of NECSA runs on one task that differ in exactly one setting (``ABLATION_KEYS``)."""
+    out = []
+    necsa_runs = [r for r in runs if r.config.get("necsa", True)]
+    for key in ABLATION_KEYS:
+        buckets: dict[tuple, list[Run]] = defaultdict(list)
+        for r in necsa_runs:
+            rest = {k: v for k, v in r.config.items() if k not in NOT_METHOD | {key, "necsa_core", "versions"}}
+            buckets[(r.env, json.dumps(rest, sort_keys=True))].append(r)
+        for (env, _), group in buckets.items():
+            values = sorted({json.dumps(r.config.get(key)) for r in group})
+            if len(values) < 2:
+                continue
+            points = []
+            for v in values:
+                g = [r for r in group if json.dumps(r.config.get(key)) == v]
+                points.append(
+                    {
+                        "value": json.loads(v),
+                        "final": stat([r.final() for r in g]),
+                        "auc": stat([float(r.returns.mean()) for r in g]),
+                    }
+                )
+            out.append({"env": env, "setting": key, "points": points})
+    return out
+
+
+def visit_density(runs: list[Run], max_count: int = 10) -> list[dict[str, Any]]:
+    """From the saved memories: how many patterns were visited 1, 2, ..., >= max_count times, per task and order."""
+    from necsa import Necsa
+
+    acc: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
+    for r in runs:
+        path = r.path / "necsa_memory.npz"
+        if r.config.get("necsa", True) and path.exists():
+            counts = Necsa.load(path).memory.counts()
+            hist = np.bincount(np.minimum(counts, max_count), minlength=max_count + 1)[1:]
+            acc[(r.env, int(r.config.get("order", 3)))].append(hist)
+    out = []
+    for (env, order), hists in sorted(acc.items()):
+        h = np.mean(hists, axis=0)
+        out.append(
+            {
+                "env": env,
+                "order": order,
+                "runs": len(hists),
+                "patterns": float(h.sum()),
+                "visited_once": float(h[0]),
+                "histogram": h.tolist(),  # index i: visited i+1 times (the last: >= max_count)
+            }
+        )
+    return out

@@ -1,0 +1,344 @@
+"""The run layer: what every training run shares, whichever backbone trains it.
+
+A run directory holds ``config.json`` (the resolved :class:`~necsa.experiments.train.TrainConfig`,
+the NECSA core's settings, library versions), ``eval.csv`` and ``episodes.csv`` (flushed after each
+row), TensorBoard logs under ``tb/``, ``checkpoints/`` while the run is going, and at the end the
+policy, the NECSA memory and ``summary.json`` (written last: it marks the run finished).
+
+A backbone (SB3 TD3/DDPG/DQN in ``sb3.py``, Tianshou Rainbow in ``rainbow.py``, DrQ-v2 in
+``drqv2.py``) implements :class:`Backbone`: it is built from the config and the core, trains until
+the run's last step, calling :meth:`Run.episode` for each finished episode and :meth:`Run.advanced`
+after each chunk of env steps is stored, evaluates a number of episodes, and saves and restores its
+state in a checkpoint directory. :func:`execute` does everything else:
+
+- the evaluation protocol: ``eval_episodes`` episodes each time the step count crosses a multiple of
+  ``eval_every`` (logged at that multiple), and once more at the last step if that is not one;
+- the checkpoint-due rule (:meth:`Run.checkpoint_due`): at the first chunk end past each multiple of
+  ``checkpoint_every``, never at the last step. A checkpoint is an atomic directory
+  (:func:`~necsa.experiments.checkpoint.write_checkpoint_dir`) holding the backbone's files and
+  ``run.json``, this layer's bookkeeping (CSV rows written, last evaluation, wall time);
+- resuming: the newest checkpoint that passes its check is restored and the CSV logs are cut back to
+  the rows written before it, so a finished run's logs are those of a run never stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import platform
+import shutil
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+
+from necsa import __version__
+from necsa.experiments.checkpoint import latest_checkpoint, write_checkpoint_dir
+from necsa.io import atomic_write, synced_write
+
+if TYPE_CHECKING:
+    from necsa import Necsa
+    from necsa.experiments.train import TrainConfig
+
+__all__ = [
+    "Backbone",
+    "CsvLog",
+    "EPISODE_COLUMNS",
+    "EVAL_COLUMNS",
+    "EVAL_EPSILON",
+    "Run",
+    "count_rows",
+    "eval_columns",
+    "episode_columns",
+    "execute",
+    "truncate_csv",
+]
+
+EVAL_EPSILON = 0.005  # Atari evaluation: epsilon-greedy, as the authors' eps_test
+EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
+EPISODE_COLUMNS = [
+    "step",
+    "raw_return",
+    "revised_return",
+    "length",
+    "patterns",
+    "mean_score",
+    "hit_rate",
+    "mean_abs_delta",
+    "mean_delta",
+    "positive_fraction",
+]
+RUN_STATE = "run.json"  # this layer's bookkeeping in a checkpoint directory
+
+
+def eval_columns(unit: str = "step") -> list[str]:
+    """eval.csv's columns; the first names what the run counts (``step``, or ``frame`` for DrQ-v2)."""
+    return [unit, *EVAL_COLUMNS[1:]]
+
+
+def episode_columns(unit: str = "step") -> list[str]:
+    """episodes.csv's columns, first the unit the run counts (the step or frame the episode ended)."""
+    return [unit, *EPISODE_COLUMNS[1:]]
+
+
+class Backbone(Protocol):
+    """What a training algorithm gives the run layer.
+
+    ``__init__(config, core, run_dir)`` builds the learner (with NECSA's buffer when ``core`` is not
+    None); :attr:`step` counts the env steps (or frames, see :attr:`unit`) taken so far.
+    """
+
+    unit: ClassVar[str]  # what ``step`` counts and eval.csv's first column is named: "step" or "frame"
+    step: int
+
+    def train(self, run: Run) -> None:
+        """Train until ``run.config.steps``, calling ``run.episode`` and ``run.advanced`` as it goes."""
+
+    def evaluate(self, episodes: int) -> np.ndarray:
+        """The returns of ``episodes`` evaluation episodes (on the evaluation env)."""
+
+    def save(self, directory: Path) -> None:
+        """Write everything the rest of the run depends on into ``directory`` (safe formats)."""
+
+    def restore(self, directory: Path) -> None:
+        """Load what :meth:`save` wrote into this freshly built backbone (sets :attr:`step`)."""
+
+    def save_policy(self, path: Path) -> None:
+        """Write the final policy (a torch state dict)."""
+
+
+class CsvLog:
+    """Append rows to a CSV file, flushed after each row.
+
+    A file that exists already keeps its own header: a run resumed by a newer version that logs
+    more columns goes on writing the columns the file has, so that every row fits its header.
+    """
+
+    def __init__(self, path: Path, columns: list[str]) -> None:
+        header = None
+        if path.exists() and path.stat().st_size:
+            with path.open(newline="") as f:
+                header = f.readline().rstrip("\n").split(",")
+            missing = sorted(set(header) - set(columns))
+            if missing:
+                raise ValueError(f"{path}: its columns {', '.join(missing)} are not ones this necsa logs")
+        self._f = path.open("a", newline="")
+        self._w = csv.writer(self._f, lineterminator="\n")
+        self.columns = header or columns
+        if header is None:
+            self._w.writerow(columns)
+            self._f.flush()
+
+    def write(self, row: dict) -> None:
+        self._w.writerow([row[c] for c in self.columns])
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def truncate_csv(path: Path, rows: int) -> None:
+    """Keep the header and the first ``rows`` rows (atomically)."""
+    lines = []
+    if path.exists():
+        with path.open(newline="") as f:
+            lines = f.readlines()
+    atomic_write(path, "".join(lines[: rows + 1]))
+
+
+def count_rows(path: Path) -> int:
+    """Rows of a CSV file below its header."""
+    with path.open() as f:
+        return sum(1 for _ in f) - 1
+
+
+def versions() -> dict[str, str]:
+    """The versions a run was made with (``config.json``)."""
+    import gymnasium
+    import torch
+
+    out = {"necsa": __version__, "python": platform.python_version(), "numpy": np.__version__}
+    out.update(torch=torch.__version__, gymnasium=gymnasium.__version__)
+    for name in ("stable_baselines3", "tianshou", "dm_control"):
+        try:
+            out[name] = __import__(name).__version__
+        except (ImportError, AttributeError):
+            pass
+    return out
+
+
+class Run:
+    """One run in progress: its directory, logs, progress bar and bookkeeping, as a backbone sees it.
+
+    :attr:`state` is the run's JSON-able bookkeeping, saved in every checkpoint (a backbone may keep
+    values of its own there too).
+    """
+
+    def __init__(self, config: TrainConfig, core: Necsa | None, backbone: Backbone) -> None:
+        self.config, self.core, self.backbone = config, core, backbone
+        self.run_dir = config.run_dir
+        self.unit = getattr(backbone, "unit", "step")
+        self.state: dict[str, Any] = {
+            "last_eval": float("nan"),
+            "last_eval_step": -1,
+            "wall_seconds": 0.0,
+            "resumed_at": [],
+            "checkpoint_step": 0,
+            "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
+            "open_length": [0],
+            "calibration_recorded": False,
+        }
+        self._t0 = time.perf_counter()
+        self._shown = 0
+        self._logs: tuple[CsvLog, CsvLog] | None = None
+        self._writer = None
+        self._bar = None
+
+    # ------------------------------------------------------------------ what a backbone calls
+    def episode(self, row: dict[str, Any]) -> None:
+        """Log one finished episode: an :class:`~necsa.adapters.record.EpisodeRecord`'s fields and
+        ``step``, the step (in the run's :attr:`unit`) the episode ended at."""
+        row = dict(row)
+        step = row[self.unit] = row.pop("step")
+        self._logs[1].write(row)
+        if self.core is not None:
+            for name in ("patterns", "hit_rate", "mean_abs_delta"):
+                self._writer.add_scalar(f"necsa/{name}", row[name], step)
+
+    def advanced(self, step: int) -> None:
+        """The env steps up to ``step`` are stored: evaluate if a multiple of ``eval_every`` was
+        crossed, show progress, record an auto abstraction's choice, checkpoint if one is due."""
+        every = self.config.eval_every
+        if step // every > self._shown // every:
+            self.evaluate(step // every * every)
+        self._bar.update(step - self._shown)
+        self._shown = step
+        post = {"eval": f"{self.state['last_eval']:.1f}"}
+        if self.core is not None:
+            post["patterns"] = len(self.core.memory)
+        self._bar.set_postfix(post, refresh=False)
+        self._record_calibration()
+        self.checkpoint(step)
+
+    # ------------------------------------------------------------------ the protocol
+    def evaluate(self, at: int) -> None:
+        r = np.asarray(self.backbone.evaluate(self.config.eval_episodes), dtype=np.float64)
+        self._logs[0].write({self.unit: at, "mean": r.mean(), "std": r.std(), "min": r.min(), "max": r.max()})
+        self._writer.add_scalar("eval/mean_return", float(r.mean()), at)
+        self.state["last_eval"], self.state["last_eval_step"] = float(r.mean()), at
+
+    def checkpoint_due(self, step: int) -> dict[str, Any] | None:
+        """The bookkeeping to save if a checkpoint is due at ``step``, else None.
+
+        Steps come in chunks (``train_freq``): a checkpoint is taken at the first chunk end past
+        each multiple of ``checkpoint_every``, never at the last step (the finished run needs none).
+        """
+        every, state = self.config.checkpoint_every, self.state
+        if not every or step // every <= state["checkpoint_step"] // every or step >= self.config.steps:
+            return None
+        state["checkpoint_step"] = step
+        extra = dict(state, wall_seconds=state["wall_seconds"] + time.perf_counter() - self._t0)
+        extra["eval_rows"] = count_rows(self.run_dir / "eval.csv")
+        extra["episode_rows"] = count_rows(self.run_dir / "episodes.csv")
+        return extra
+
+    def checkpoint(self, step: int) -> Path | None:
+        extra = self.checkpoint_due(step)
+        if extra is None:
+            return None
+
+        def write(tmp: Path) -> None:
+            self.backbone.save(tmp)
+            synced_write(tmp / RUN_STATE, json.dumps(extra))
+
+        return write_checkpoint_dir(self.run_dir, step, write)
+
+    def _record_calibration(self) -> None:
+        """Once an ``auto`` abstraction has chosen (SPEC 12): ``config.json`` gains ``calibration``, the log a line."""
+        core = self.core
+        if core is None or core.calibration is None or self.state.get("calibration_recorded"):
+            return
+        path = self.run_dir / "config.json"
+        record = json.loads(path.read_text())
+        record["calibration"] = core.calibration.to_dict()
+        atomic_write(path, json.dumps(record, indent=2))
+        print(f"{self.run_dir.name}: auto abstraction: {core.calibration.reason}", flush=True)
+        self.state["calibration_recorded"] = True
+
+    # ------------------------------------------------------------------ start and finish
+    def _start(self, resume: bool) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        run_dir, config = self.run_dir, self.config
+        checkpoint = latest_checkpoint(run_dir) if resume else None
+        if resume and checkpoint is None:
+            print(f"{run_dir} has no checkpoint yet: starting it again from step 0", flush=True)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if checkpoint is None:
+            record = dataclasses.asdict(config)
+            record["necsa_core"] = self.core.config.to_dict() if self.core else None
+            record["versions"] = versions()
+            atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
+            for name in ("eval.csv", "episodes.csv"):
+                (run_dir / name).unlink(missing_ok=True)
+        else:
+            self.backbone.restore(checkpoint)
+            if (checkpoint / RUN_STATE).exists():
+                extra = json.loads((checkpoint / RUN_STATE).read_text())
+            else:  # written before run.json existed: the bookkeeping is in the backbone's state.json
+                extra = json.loads((checkpoint / "state.json").read_text())["run"]
+            self.state.update(extra)
+            self.state["resumed_at"] = [*self.state["resumed_at"], self.backbone.step]
+            truncate_csv(run_dir / "eval.csv", self.state.pop("eval_rows"))
+            truncate_csv(run_dir / "episodes.csv", self.state.pop("episode_rows"))
+        self._logs = (
+            CsvLog(run_dir / "eval.csv", eval_columns(self.unit)),
+            CsvLog(run_dir / "episodes.csv", episode_columns(self.unit)),
+        )
+        self._writer = SummaryWriter(str(run_dir / "tb" / "run_1"))
+        self._shown = self.backbone.step
+        unit = self.unit
+        self._bar = tqdm(total=config.steps, initial=self._shown, disable=config.quiet, unit=unit,
+                         dynamic_ncols=True, desc=run_dir.name)  # fmt: skip
+        self._t0 = time.perf_counter()
+
+    def _close(self) -> None:
+        for closer in (self._bar, self._writer, *(self._logs or ())):
+            if closer is not None:
+                closer.close()
+
+    def _finish(self) -> Path:
+        """Write the final policy, memory and ``summary.json`` (last: it marks the run finished)."""
+        run_dir, config = self.run_dir, self.config
+        self.backbone.save_policy(run_dir / "policy.pt")
+        if self.core is not None:
+            self.core.save(run_dir / "necsa_memory.npz")
+        summary = {
+            "steps": config.steps,
+            "wall_seconds": self.state["wall_seconds"] + time.perf_counter() - self._t0,
+            "final_eval_mean": self.state["last_eval"],
+            "patterns": len(self.core.memory) if self.core else 0,
+            "resumed_at": self.state["resumed_at"],
+        }
+        if self.unit != "step":
+            summary["unit"] = self.unit
+        atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
+        shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
+        return run_dir
+
+
+def execute(config: TrainConfig, backbone_class: type, core: Necsa | None, resume: bool) -> Path:
+    """Train (or, with ``resume``, continue from its last checkpoint) one run with a backbone; return its directory."""
+    backbone = backbone_class(config, core, config.run_dir)
+    run = Run(config, core, backbone)
+    run._start(resume)
+    try:
+        backbone.train(run)
+        if run.state["last_eval_step"] != config.steps:
+            run.evaluate(config.steps)
+    finally:
+        run._close()
+    return run._finish()

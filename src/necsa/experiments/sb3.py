@@ -1,0 +1,326 @@
+"""The Stable-Baselines3 backbone: TD3 and DDPG on MuJoCo, DQN on Atari, with NECSA's replay buffer.
+
+Read top to bottom: the model (SB3's algorithm; with NECSA on, ``NecsaReplayBuffer`` or its n-step
+version from ``necsa.adapters.sb3``, and for DQN the hidden features of the Q-network's trunk) ->
+training through ``model.learn`` with a callback that hands finished episodes and stored steps to
+the run layer (``run.py``) -> evaluation (deterministic; Atari epsilon-greedy 0.005 on full games)
+-> checkpoints.
+
+A checkpoint is taken after an env step has been stored in the replay buffer and before that step's
+gradient update (``on_rollout_end``). It holds everything the rest of the run depends on, in safe
+formats (no pickle):
+
+- ``model.pt``: the policy's state dict (actor, critic and their targets), the optimizers and the
+  torch RNG state, read back with ``torch.load(weights_only=True)``;
+- ``buffer.npz``: the filled part of the replay buffer, NECSA's raw rewards, pattern keys and open
+  episodes included, and both envs' state (MuJoCo physics through ``mj_getState``, the ALE's
+  emulator, time limit, Monitor);
+- ``necsa_memory.npz``: the NECSA core's memory (``Necsa.save``);
+- ``state.json``: counters and the numpy / Python / action-space RNG states.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from necsa.adapters.features import HIDDEN_FEATURES
+from necsa.adapters.record import EpisodeRecord
+from necsa.experiments.checkpoint import (
+    CHECKPOINT_VERSION,
+    bitgen_state,
+    check_env_savable,
+    env_state,
+    global_rng_state,
+    set_env_state,
+    set_global_rng_state,
+)
+from necsa.experiments.envs import is_atari, make_env
+from necsa.experiments.run import EVAL_EPSILON
+from necsa.io import synced_write
+
+if TYPE_CHECKING:
+    from necsa import Necsa
+    from necsa.experiments.run import Run
+    from necsa.experiments.train import TrainConfig
+
+__all__ = ["SB3Backbone"]
+
+_BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
+    """The SB3 algorithm of the run, with the NECSA replay buffer when NECSA is on."""
+    import torch
+    from stable_baselines3 import DDPG, DQN, TD3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from necsa.adapters.sb3 import NecsaNStepReplayBuffer, NecsaReplayBuffer
+
+    kwargs = dict(
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        train_freq=config.train_freq,
+        gradient_steps=1,
+        tensorboard_log=str(run_dir / "tb"),
+        seed=config.seed,
+        device="cpu" if config.device == "auto" and not _cuda() else config.device,
+        verbose=0,
+    )
+    buffer_kwargs = {}
+    if core is not None:
+        buffer_kwargs = dict(necsa=core, mode=config.mode, revision=config.revision, measure=config.measure)
+    if config.algo == "dqn":
+        n_steps = config.n_steps
+        if core is not None:
+            kwargs["replay_buffer_class"] = NecsaNStepReplayBuffer if n_steps > 1 else NecsaReplayBuffer
+            kwargs["replay_buffer_kwargs"] = dict(
+                buffer_kwargs, **({"n_steps": n_steps, "gamma": config.gamma} if n_steps > 1 else {})
+            )
+        else:
+            kwargs["n_steps"] = n_steps
+        model = DQN(
+            "CnnPolicy",
+            env,
+            target_update_interval=config.target_update,
+            exploration_fraction=config.exploration_steps / config.steps,
+            exploration_initial_eps=1.0,
+            exploration_final_eps=0.05,
+            **kwargs,
+        )
+        if core is not None:
+            from necsa.adapters.features import HiddenFeatures
+
+            trunk = model.q_net.features_extractor.cnn
+            with torch.no_grad():
+                in_dim = int(trunk(torch.zeros(1, *env.observation_space.shape)).shape[1])
+            model.replay_buffer.feature_fn = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=config.seed)
+        return model
+    n_act = int(np.prod(env.action_space.shape))
+    kwargs.update(
+        tau=config.tau,
+        action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
+        policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
+    )
+    if core is not None:
+        kwargs["replay_buffer_class"] = NecsaReplayBuffer
+        kwargs["replay_buffer_kwargs"] = buffer_kwargs
+    if config.algo == "td3":
+        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, **kwargs)
+    else:
+        model = DDPG("MlpPolicy", env, **kwargs)
+    if core is not None and config.measure == "q":
+
+        def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                obs = torch.as_tensor(observations, dtype=torch.float32)
+                act = torch.as_tensor(actions, dtype=torch.float32)
+                return model.critic.q1_forward(obs, act).numpy().reshape(-1)
+
+        model.replay_buffer.value_fn = q_values
+    return model
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def _optimizers(policy) -> dict[str, Any]:
+    """The optimizers of an SB3 policy: actor and critic (TD3, DDPG) or the Q-network's (DQN)."""
+    found = {}
+    for name in ("actor", "critic"):
+        part = getattr(policy, name, None)
+        if part is not None and getattr(part, "optimizer", None) is not None:
+            found[name] = part.optimizer
+    if getattr(policy, "optimizer", None) is not None:
+        found["policy"] = policy.optimizer
+    return found
+
+
+def _buffer_arrays(buffer) -> dict[str, np.ndarray]:
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    names = [f for f in _BUFFER_FIELDS if getattr(buffer, f, None) is not None]
+    names += list(getattr(buffer, "checkpoint_fields", ()))
+    arrays = {name: getattr(buffer, name)[:n] for name in names}
+    arrays.update(getattr(buffer, "checkpoint_extra", dict)())
+    return arrays
+
+
+def _restore_buffer(buffer, arrays: dict[str, np.ndarray], pos: int, full: bool) -> None:
+    for name, a in arrays.items():
+        if name.startswith("extra/"):
+            continue
+        getattr(buffer, name)[: len(a)] = a
+    buffer.pos, buffer.full = pos, full
+    if hasattr(buffer, "restore_extra"):
+        buffer.restore_extra({k: v for k, v in arrays.items() if k.startswith("extra/")})
+
+
+class SB3Backbone:
+    """TD3, DDPG or DQN from Stable-Baselines3 (see the module docstring)."""
+
+    unit: ClassVar[str] = "step"
+
+    def __init__(self, config: TrainConfig, core: Necsa | None, run_dir: Path) -> None:
+        from stable_baselines3.common.monitor import Monitor
+
+        self.config, self.core = config, core
+        self.atari = is_atari(config.env)
+        # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
+        self.env = make_env(config.env, training=True) if self.atari else Monitor(make_env(config.env))
+        self.eval_env = make_env(config.env, training=False) if self.atari else Monitor(make_env(config.env))
+        if config.checkpoint_every:
+            check_env_savable(self.env)
+        self.model = _build_model(config, self.env, core, run_dir)
+        self.eval_env.reset(seed=config.seed + 10_000)
+        self._resumed = False
+
+    @property
+    def step(self) -> int:
+        return int(self.model.num_timesteps)
+
+    def train(self, run: Run) -> None:
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        core, resumed, state = self.core, self._resumed, run.state
+
+        class Hooks(BaseCallback):
+            def _on_training_start(self) -> None:
+                # a checkpoint is taken before its step's gradient update: do that update first
+                if resumed and self.model.num_timesteps > self.model.learning_starts:
+                    self.model.train(batch_size=self.model.batch_size, gradient_steps=1)
+
+            def _on_rollout_end(self) -> None:
+                # SB3 stores a step's transition after on_step, so NECSA's finished episodes are
+                # collected here, once the rollout (train_freq steps) is in the buffer
+                step = self.num_timesteps
+                if core is not None:
+                    buf = self.model.replay_buffer
+                    for rec in buf.pop_finished():
+                        run.episode(dict(rec.to_dict(), step=step - (buf.n_adds - rec.added) * buf.n_envs))
+                run.advanced(step)
+
+            def _on_step(self) -> bool:
+                if core is None:  # the learner's episodes, as a NECSA buffer would see them (Atari: lives)
+                    rewards, dones = self.locals["rewards"], self.locals["dones"]
+                    for i, (r, done) in enumerate(zip(rewards, dones, strict=True)):
+                        state["open_return"][i] += float(r)
+                        state["open_length"][i] += 1
+                        if done:
+                            rec = EpisodeRecord.plain(state["open_return"][i], state["open_length"][i], env=i)
+                            run.episode(dict(rec.to_dict(), step=self.num_timesteps))
+                            state["open_return"][i], state["open_length"][i] = 0.0, 0
+                return True
+
+        self.model.learn(
+            total_timesteps=self.config.steps - self.step,
+            callback=Hooks(),
+            tb_log_name="sb3",
+            reset_num_timesteps=not resumed,
+            progress_bar=False,
+        )
+
+    def evaluate(self, episodes: int) -> np.ndarray:
+        from stable_baselines3.common.evaluation import evaluate_policy
+
+        model = self.model
+        if self.atari:  # epsilon-greedy 0.005 as the authors: a greedy policy can stall a game (no FIRE)
+            rate, model.exploration_rate = model.exploration_rate, EVAL_EPSILON
+        returns, _ = evaluate_policy(
+            model, self.eval_env, n_eval_episodes=episodes, deterministic=not self.atari, return_episode_rewards=True
+        )
+        if self.atari:
+            model.exploration_rate = rate
+        return np.asarray(returns, dtype=np.float64)
+
+    def save_policy(self, path: Path) -> None:
+        import torch
+
+        self.model.policy.set_training_mode(False)
+        torch.save(self.model.policy.state_dict(), path)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, directory: Path) -> None:
+        import torch
+
+        model = self.model
+        blob = {"policy": model.policy.state_dict(), "torch_rng": torch.get_rng_state()}
+        blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
+        torch.save(blob, directory / "model.pt")
+        buf = model.replay_buffer
+        arrays = _buffer_arrays(buf)
+        env_json, env_arrays = env_state(self.env)
+        eval_json, eval_arrays = env_state(self.eval_env)
+        arrays.update({f"env/{k}": v for k, v in env_arrays.items()})
+        arrays.update({f"eval_env/{k}": v for k, v in eval_arrays.items()})
+        arrays["last_obs"] = np.asarray(model._last_obs)
+        if model._last_original_obs is not None:
+            arrays["last_original_obs"] = np.asarray(model._last_original_obs)
+        synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
+        if self.core is not None:
+            self.core.save(directory / "necsa_memory.npz")
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "num_timesteps": int(model.num_timesteps),
+            "episode_num": int(model._episode_num),
+            "n_updates": int(model._n_updates),
+            "progress_remaining": float(model._current_progress_remaining),
+            "buffer": {"pos": int(buf.pos), "full": bool(buf.full)},
+            "ep_info_buffer": [{k: float(v) for k, v in info.items()} for info in (model.ep_info_buffer or [])],
+            "rng": global_rng_state(),
+            "action_space_rng": bitgen_state(model.action_space.np_random),
+            "env": env_json,
+            "eval_env": eval_json,
+            "algo": {k: getattr(model, k) for k in ("_n_calls", "exploration_rate") if hasattr(model, k)},
+        }
+        synced_write(directory / "state.json", json.dumps(state))
+
+    def restore(self, directory: Path) -> None:
+        """Load a checkpoint into this freshly built model, its envs and core (the envs are reset
+        first so that their wrappers accept steps, then overwritten)."""
+        import torch
+
+        model = self.model
+        state = json.loads((directory / "state.json").read_text())
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{directory}: checkpoint version {state.get('version')!r}, this necsa reads {CHECKPOINT_VERSION}"
+            )
+        blob = torch.load(directory / "model.pt", weights_only=True)
+        model.policy.load_state_dict(blob["policy"])
+        for k, opt in _optimizers(model.policy).items():
+            opt.load_state_dict(blob[f"optimizer/{k}"])
+        with np.load(directory / "buffer.npz", allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        model._last_obs = arrays.pop("last_obs")
+        model._last_original_obs = arrays.pop("last_original_obs", None)
+        env_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("env/")]}
+        eval_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("eval_env/")]}
+        model._last_episode_starts = np.zeros(model.n_envs, dtype=bool)
+        _restore_buffer(model.replay_buffer, arrays, state["buffer"]["pos"], state["buffer"]["full"])
+        if self.core is not None:
+            self.core.load_memory(directory / "necsa_memory.npz")
+        model.num_timesteps = state["num_timesteps"]
+        model._episode_num = state["episode_num"]
+        model._n_updates = state["n_updates"]
+        model._current_progress_remaining = state["progress_remaining"]
+        model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
+        model.ep_success_buffer = deque(maxlen=model._stats_window_size)
+        for k, v in state.get("algo", {}).items():
+            setattr(model, k, v)
+        self.env.reset()
+        set_env_state(self.env, state["env"], env_arrays)
+        set_env_state(self.eval_env, state["eval_env"], eval_arrays)
+        set_global_rng_state(state["rng"])
+        model.action_space.np_random.bit_generator.state = state["action_space_rng"]
+        torch.set_rng_state(blob["torch_rng"])
+        self._resumed = True
