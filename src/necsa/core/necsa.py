@@ -35,7 +35,7 @@ LIMIT = 1e280
 _MAX_PRIOR = 1e12  # pseudo-occurrences
 
 
-def _as_floats(name: str, a) -> np.ndarray:
+def as_floats(name: str, a) -> np.ndarray:
     """``a`` as a float64 array, or a ValueError naming it (strings, objects, ragged lists...)."""
     try:
         return np.asarray(a, dtype=np.float64)
@@ -43,7 +43,7 @@ def _as_floats(name: str, a) -> np.ndarray:
         raise ValueError(f"{name} must be an array of numbers: {e}") from None
 
 
-def _check_finite(name: str, a: np.ndarray) -> None:
+def check_finite(name: str, a: np.ndarray) -> None:
     """Raise a ValueError naming the first step (and dimension) holding NaN, inf or a value beyond +-LIMIT."""
     bad = ~np.isfinite(a)
     what = "a non-finite value"
@@ -385,12 +385,12 @@ class Necsa:
 
     # ------------------------------------------------------------------ the method
     def _check_x(self, x) -> np.ndarray:
-        x = _as_floats("x", x)
+        x = as_floats("x", x)
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ValueError(
                 f"x must have shape (T, {self.dim}) (one row per step, {self.dim} values each), got {x.shape}"
             )
-        _check_finite("x", x)
+        check_finite("x", x)
         return x
 
     def keys(self, x) -> np.ndarray:
@@ -436,12 +436,12 @@ class Necsa:
     def _episode(self, x, rewards, values=None):
         """Checked ``x`` and rewards, the keys of each stored order, the return, and the window values per order."""
         x = self._check_x(x)
-        r = _as_floats("rewards", rewards)
+        r = as_floats("rewards", rewards)
         if r.ndim != 1 or r.shape[0] != x.shape[0]:
             raise ValueError(f"rewards must have shape ({x.shape[0]},) to match x, got {r.shape}")
         if r.shape[0] == 0:
             raise ValueError("the episode is empty (T = 0): an episode needs at least one step")
-        _check_finite("rewards", r)
+        check_finite("rewards", r)
         g = math.fsum(r.tolist())
         if abs(g) > LIMIT:
             raise ValueError(f"the rewards sum to {g:g}, beyond +-{LIMIT:g}: scale the rewards down")
@@ -451,10 +451,10 @@ class Necsa:
         keys = [pattern_keys(cells, k) for k in ks]
         window_values = None
         if values is not None:
-            v = _as_floats("values", values)
+            v = as_floats("values", values)
             if v.shape != r.shape:
                 raise ValueError(f"values must have shape {r.shape} (one per step), got {v.shape}")
-            _check_finite("values", v)
+            check_finite("values", v)
             if self.config.prior:
                 raise ValueError("prior > 0 shrinks towards the mean return: it cannot be used with values (measure q)")
             c = np.concatenate([[0.0], np.cumsum(v)])

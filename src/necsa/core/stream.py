@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from necsa.core.necsa import LIMIT, Necsa, Revision, _as_floats, _check_finite
+from necsa.core.necsa import LIMIT, Necsa, Revision, as_floats, check_finite
 
 __all__ = ["EpisodeStream", "FinishedEpisode"]
 
@@ -77,8 +77,8 @@ class EpisodeStream:
         :param rewards: raw rewards of this step, shape ``(n_envs,)``.
         :param dones: termination *or* truncation, shape ``(n_envs,)``: both end a NECSA episode.
         """
-        x = _as_floats("x", x)
-        r = _as_floats("rewards", rewards)
+        x = as_floats("x", x)
+        r = as_floats("rewards", rewards)
         try:
             d = np.asarray(dones).astype(bool)
         except (TypeError, ValueError) as e:
@@ -91,8 +91,8 @@ class EpisodeStream:
         # the step is atomic: every env's data is checked before any episode changes or is processed
         for i in range(n):
             try:
-                _check_finite("x", x[i : i + 1])
-                _check_finite("rewards", r[i : i + 1])
+                check_finite("x", x[i : i + 1])
+                check_finite("rewards", r[i : i + 1])
             except ValueError as e:
                 raise ValueError(f"env {i}: {str(e).replace('at step 0, ', 'at ').replace(' at step 0', '')}") from None
         for i in np.flatnonzero(d):
