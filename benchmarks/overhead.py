@@ -2,16 +2,18 @@
 
     python benchmarks/overhead.py [--env Hopper-v5] [--algo td3] [--steps 20000] [--repeats 3]
         [--revisions episode sample] [--out benchmarks/results/overhead.json]
-    python benchmarks/overhead.py --env ALE/Breakout-v5 --algo dqn --steps 20000 --revisions episode \\
-        --out benchmarks/results/overhead_dqn.json
+    python benchmarks/overhead.py --algo dqn --out benchmarks/results/overhead_dqn.json      # ALE/Breakout-v5
+    python benchmarks/overhead.py --algo rainbow --out benchmarks/results/overhead_rainbow.json
+    python benchmarks/overhead.py --algo drqv2 --out benchmarks/results/overhead_drqv2.json  # cartpole-balance
 
 ``--repeats`` pairs of runs per revision mode (default 3), each pair in two processes at once (one
 torch thread each, same seed, same steps, the backbone's default random start steps): X beside
 NECSA-X, the process started first alternating from pair to pair. Each pair's ratio of wall times
 (training plus one final evaluation episode) is kept; the median ratio and its range over the
-pairs are reported, with the env steps per second of both. One pair is not enough to tell 1.02
-from 1.00 on a shared machine: the same pair rerun on another day differed by 7%. Atari backbones
-(dqn, rainbow) support episode revision only.
+pairs are reported, with the env steps (DrQ-v2: frames) per second of both. One pair is not enough
+to tell 1.02 from 1.00 on a shared machine: the same pair rerun on another day differed by 7%. The
+pixel backbones (dqn, rainbow, drqv2) support episode revision only; drqv2 runs on ``--device cpu``
+and its steps are frames (default 6000: the 4000 seed frames, then 500 updates of batch 256).
 """
 
 from __future__ import annotations
@@ -27,11 +29,18 @@ import tempfile
 import time
 from pathlib import Path
 
+from necsa.io import atomic_write
+
+DEFAULT_ENV = {"td3": "Hopper-v5", "ddpg": "Hopper-v5", "dqn": "ALE/Breakout-v5", "rainbow": "ALE/Breakout-v5",
+               "drqv2": "dm_control/cartpole-balance-v0"}  # fmt: skip
+
 
 def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False):
     cmd = [sys.executable, "-m", "necsa.cli", "train", "--env", env, "--algo", algo, "--seed", str(seed),
            "--steps", str(steps), "--eval-every", str(steps), "--eval-episodes", "1", "--quiet",
            "--checkpoint-every", "0"]  # fmt: skip
+    if algo == "drqv2":
+        cmd += ["--device", "cpu"]
     runs = {
         "baseline": cmd + ["--no-necsa", "--out", str(tmp / f"base-{revision}" / "x")],
         "necsa": cmd + ["--revision", revision, "--out", str(tmp / f"necsa-{revision}" / "x")],
@@ -74,14 +83,19 @@ def repeated(env, algo, steps, seed, revision, tmp, repeats: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="Hopper-v5")
-    ap.add_argument("--algo", default="td3")
-    ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--env", help="default: Hopper-v5 (td3, ddpg), ALE/Breakout-v5 (dqn, rainbow), cartpole-balance")
+    ap.add_argument("--algo", default="td3", choices=sorted(DEFAULT_ENV))
+    ap.add_argument("--steps", type=int, help="env steps (DrQ-v2: frames); default 20000, drqv2 6000")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3, help="pairs per revision mode (the median ratio is reported)")
-    ap.add_argument("--revisions", nargs="+", default=["episode", "sample"], choices=["episode", "sample"])
+    ap.add_argument("--revisions", nargs="+", choices=["episode", "sample"], help="default: both (td3, ddpg), episode")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/overhead.json"))
     args = ap.parse_args()
+    args.env = args.env or DEFAULT_ENV[args.algo]
+    args.steps = args.steps or (6000 if args.algo == "drqv2" else 20_000)
+    args.revisions = args.revisions or (["episode", "sample"] if args.algo in ("td3", "ddpg") else ["episode"])
+    if args.algo not in ("td3", "ddpg") and "sample" in args.revisions:
+        ap.error(f"--algo {args.algo} supports --revisions episode only")
     tmp = Path(tempfile.mkdtemp(prefix="necsa-overhead-"))
     try:
         result = {
@@ -91,19 +105,20 @@ def main() -> None:
             "algo": args.algo,
             "steps": args.steps,
             "repeats": args.repeats,
+            "unit": "frames" if args.algo == "drqv2" else "steps",
         }
         for mode in args.revisions:
             result[mode] = repeated(args.env, args.algo, args.steps, args.seed, mode, tmp, args.repeats)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    name = args.algo.upper()
+    atomic_write(args.out, json.dumps(result, indent=2))
+    name, unit = args.algo.upper(), result["unit"]
     for mode in args.revisions:
         r = result[mode]
         print(
-            f"revision {mode}: NECSA-{name} {r['necsa']:.1f} s ({r['necsa_steps_per_second']:.1f} steps/s), "
-            f"{name} {r['baseline']:.1f} s ({r['baseline_steps_per_second']:.1f} steps/s) (medians); ratio median "
+            f"revision {mode}: NECSA-{name} {r['necsa']:.1f} s ({r['necsa_steps_per_second']:.1f} {unit}/s), "
+            f"{name} {r['baseline']:.1f} s ({r['baseline_steps_per_second']:.1f} {unit}/s) (medians); ratio median "
             f"{r['ratio_median']:.3f}, range {r['ratio_min']:.3f}-{r['ratio_max']:.3f} over {args.repeats} pairs"
         )
     print(f"wrote {args.out}")
