@@ -247,8 +247,9 @@ class _Table:
                     new_w = 1.0 / (run.counts[p] + n0)
                     self.sum_a += float((run.sums[p] * new_w - old).sum())
                     self.sum_w += float((new_w - old_w).sum())
-                if self.bounded:
-                    np.subtract.at(self.hist, run.last[p], 1)
+                if self.bounded:  # (bincount: np.subtract.at is slow)
+                    prev = run.last[p]
+                    self.hist[: prev.max() + 1] -= np.bincount(prev, minlength=prev.max() + 1)
                     self._count(episode, p.shape[0])
                     run.last[p] = episode
         new = ~(in_m | in_r)
@@ -296,17 +297,19 @@ class _Table:
         counts = np.concatenate([r.counts[c] for r, c in zip(runs, cands, strict=True)])
         gone = np.lexsort((keys, counts, last))[:excess]
         n_main = cands[0].shape[0]
-        for run, idx in (
-            (self.main, cands[0][gone[gone < n_main]]),
-            (self.recent, cands[1][gone[gone >= n_main] - n_main]),
-        ):
-            if idx.size:
-                w = 1.0 / (run.counts[idx] + n0)
-                self.sum_a -= float((run.sums[idx] * w).sum()) if n0 else float((run.sums[idx] / run.counts[idx]).sum())
-                if n0:
-                    self.sum_w -= float(w.sum())
-                np.subtract.at(self.hist, run.last[idx], 1)
-                run.last[idx] = -1
+        main, recent = runs
+        i_m, i_r = cands[0][gone[gone < n_main]], cands[1][gone[gone >= n_main] - n_main]
+        sums = np.concatenate([main.sums[i_m], recent.sums[i_r]])
+        cnts = counts[gone]
+        if n0:
+            w = 1.0 / (cnts + n0)
+            self.sum_a -= float((sums * w).sum())
+            self.sum_w -= float(w.sum())
+        else:
+            self.sum_a -= float((sums / cnts).sum())
+        self.hist[self.oldest : cut + 1] -= np.bincount(last[gone] - self.oldest, minlength=cut + 1 - self.oldest)
+        main.last[i_m] = -1
+        recent.last[i_r] = -1
         self.n_dead += excess
         while self.oldest < self.hist.shape[0] - 1 and self.hist[self.oldest] == 0:
             self.oldest += 1
