@@ -300,7 +300,7 @@ class _Table:
         main, recent = runs
         i_m, i_r = cands[0][gone[gone < n_main]], cands[1][gone[gone >= n_main] - n_main]
         sums = np.concatenate([main.sums[i_m], recent.sums[i_r]])
-        cnts = counts[gone]
+        cnts = np.concatenate([main.counts[i_m], recent.counts[i_r]])
         if n0:
             w = 1.0 / (cnts + n0)
             self.sum_a -= float((sums * w).sum())
