@@ -32,6 +32,7 @@ from necsa.io import synced_write
 __all__ = [
     "CHECKPOINT_VERSION",
     "KEEP",
+    "MANIFEST",
     "bitgen_state",
     "check_checkpoint",
     "check_env_savable",

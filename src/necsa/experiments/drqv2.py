@@ -45,7 +45,16 @@ if TYPE_CHECKING:
     from necsa.experiments.run import Run
     from necsa.experiments.train import TrainConfig
 
-__all__ = ["FEATURE_DIM", "DrQv2Backbone", "Encoder", "Actor", "Critic", "FrameReplayBuffer", "random_shift"]
+__all__ = [
+    "FEATURE_DIM",
+    "Actor",
+    "Critic",
+    "DrQv2Backbone",
+    "Encoder",
+    "FrameReplayBuffer",
+    "TruncatedNormal",
+    "random_shift",
+]
 
 FEATURE_DIM, HIDDEN_DIM = 50, 1024
 STD_START, STD_END, STD_CLIP, SHIFT_PAD = 1.0, 0.1, 0.3, 4

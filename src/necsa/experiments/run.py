@@ -48,6 +48,7 @@ __all__ = [
     "EPISODE_COLUMNS",
     "EVAL_COLUMNS",
     "EVAL_EPSILON",
+    "RUN_STATE",
     "Run",
     "count_rows",
     "eval_columns",
@@ -154,7 +155,7 @@ def count_rows(path: Path) -> int:
         return sum(1 for _ in f) - 1
 
 
-def versions() -> dict[str, str]:
+def _versions() -> dict[str, str]:
     """The versions a run was made with (``config.json``)."""
     import gymnasium
     import torch
@@ -280,7 +281,7 @@ class Run:
         if checkpoint is None:
             record = dataclasses.asdict(config)
             record["necsa_core"] = self.core.config.to_dict() if self.core else None
-            record["versions"] = versions()
+            record["versions"] = _versions()
             atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
             for name in ("eval.csv", "episodes.csv"):
                 (run_dir / name).unlink(missing_ok=True)

@@ -40,7 +40,17 @@ from necsa.experiments.train import (
     train,
 )
 
-__all__ = ["expand", "parse_seeds", "parse_setting", "run_sweep", "run_one", "SweepResult", "NECSA_ONLY"]
+__all__ = [
+    "NECSA_ONLY",
+    "SweepResult",
+    "check_buildable",
+    "expand",
+    "parse_seeds",
+    "parse_setting",
+    "run_name",
+    "run_one",
+    "run_sweep",
+]
 
 
 def parse_seeds(text: str | Iterable[int]) -> list[int]:

@@ -32,11 +32,17 @@ from necsa.experiments.presets import get_preset
 
 __all__ = [
     "ALGOS",
+    "BACKBONES",
+    "BACKBONE_DEFAULTS",
+    "BOOKKEEPING",
     "DEVICES",
     "MEASURES",
     "MODES",
     "NECSA_ONLY",
+    "PIXEL_ALGOS",
+    "RESUME_OVERRIDES",
     "REVISIONS",
+    "SWEEP_FILES",
     "TrainConfig",
     "build_core",
     "is_finished",
@@ -445,7 +451,7 @@ def train(config: TrainConfig) -> Path:
 def resume(run_dir: str | os.PathLike, **overrides) -> Path:
     """Continue a stopped or killed run from its last checkpoint (from the start if it has none).
 
-    ``overrides`` may set only :data:`RESUME_OVERRIDES` (``quiet``, ``threads``).
+    ``overrides`` may set only :data:`RESUME_OVERRIDES` (``quiet``, ``threads``, ``device``).
     """
     bad = sorted(set(overrides) - set(RESUME_OVERRIDES))
     if bad:
