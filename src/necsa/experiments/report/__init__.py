@@ -1,27 +1,8 @@
 """``necsa report``: paper-style tables, learning curves, aggregate statistics and ablations from run directories.
 
-Every directory under the given root that holds ``config.json`` and ``eval.csv`` is a run (a
-``necsa train`` or ``necsa sweep`` run, finished or not: unfinished runs are left out unless
-``include_unfinished``). Runs are grouped by task and *method*: ``NECSA-TD3``, ``TD3``... with the
-settings in which a run differs from the other runs of its kind, e.g. ``NECSA-TD3 (order=1)``.
-
-Per task and method, over seeds (std with ddof=1, 0 for one seed):
-
-- ``max``: the maximum of the seed-averaged curve (the TD3 paper's convention), with the std over
-  seeds at that evaluation;
-- ``final``: each seed's mean of its last 3 evaluations;
-- ``at:B``: each seed's evaluation at step B (the last one at or before B; missing when a run's
-  curve does not reach B);
-- ``auc``: each seed's mean over all its evaluations (area under the curve per step).
-
-Aggregates use rliable (stratified bootstrap, 95% intervals) on the normalised final returns:
-``(score - random) / (reference - random)``; ``random`` is the mean return of the uniformly random
-episodes at the start of the runs (the ``learning_starts`` phase, ``episodes.csv``) and
-``reference`` is TD3 at 1M steps from ``shared/ANCHORS.md`` (``normalize="anchors"``) or the
-backbone's own mean final return in these runs (``normalize="runs"``).
-
-The package: ``runs`` (reading run directories), ``statistics``, ``plots`` and ``tables``;
-:func:`write_report` puts them together.
+The package: ``runs`` (which directories are runs, and how runs are grouped into methods),
+``statistics`` (what is computed per task and method, and the rliable aggregates), ``plots`` and
+``tables``; :func:`write_report` puts them together.
 """
 
 from __future__ import annotations
