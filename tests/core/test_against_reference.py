@@ -154,6 +154,30 @@ def test_random_long_episodes_with_many_patterns():
     core, _ = run_both(episodes, low, high, grid=3, order=3, epsilon=1.0)
     assert len(core.memory) > 100
 
+@pytest.mark.parametrize("capacity,prior", [(60, 0.0), (150, 1.0), (400, 0.0)])
+def test_bounded_memory_both_eviction_paths(monkeypatch, capacity, prior):
+    """SPEC 11 over many episodes: evictions served by the eviction queue (one scan of the main run
+    for many episodes) and by the scan of both runs give the reference's memory after every episode."""
+    calls = {"queue": 0, "evict": 0}
+    table = memory_module._Table
+    pop, evict = table._pop_queue, table.evict
+    monkeypatch.setattr(table, "_pop_queue", lambda self, n: calls.__setitem__("queue", calls["queue"] + 1) or pop(self, n))
+    monkeypatch.setattr(table, "evict", lambda self, *a: calls.__setitem__("evict", calls["evict"] + 1) or evict(self, *a))
+    rng = np.random.default_rng(capacity)
+    low, high = -np.ones(3), np.ones(3)
+    episodes = []
+    for _ in range(50):  # random walks: patterns recur within and across episodes, and new ones appear
+        t = int(rng.integers(5, 60))
+        episodes.append((np.clip(np.cumsum(rng.normal(0, 0.3, size=(t, 3)), axis=0), -1, 1), rng.normal(1, 2, size=t)))
+    core = Necsa(low, high, grid=4, order=2, epsilon=1.0, capacity=capacity, prior=prior)
+    ref = ReferenceNecsa(low, high, 4, 2, 1.0, capacity=capacity, prior=prior)
+    for i, (x, r) in enumerate(episodes):
+        np.testing.assert_allclose(core.process(x, r).revised, ref.process_episode(x.tolist(), r.tolist()), atol=1e-9)
+        if i % 10 == 9:
+            check_memory_matches(core, ref, episodes[: i + 1])
+    assert len(core.memory) == capacity
+    assert 0 < calls["queue"] < calls["evict"]  # both paths were taken
+
 
 def test_hashed_cell_keys_match_reference():
     """N^d >= 2^63: cell keys are hashed from exact groups of dimensions."""

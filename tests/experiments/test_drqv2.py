@@ -79,8 +79,15 @@ def test_necsa_drqv2_run_revises_the_buffer_as_a_replayed_core(tmp_path, monkeyp
     assert len(core.memory) == len(ref.memory)
 
 
-def test_baseline_drqv2_run_learns_and_revises_nothing(tmp_path):
+def test_baseline_drqv2_run_learns_and_revises_nothing(tmp_path, monkeypatch):
+    from necsa.experiments.drqv2 import DrQv2Backbone
+
+    updates = []
+    update = DrQv2Backbone.update
+    monkeypatch.setattr(DrQv2Backbone, "update", lambda self: updates.append(self.step) or update(self))
     run = train(TrainConfig(**SMALL, steps=1200, learning_starts=1000, necsa=False, out=str(tmp_path / "plain")))
+    # the authors' rate: update_every_steps 2 agent steps = one update per 4 frames after the seed frames
+    assert updates == list(range(1000, 1200, 4))
     (row,) = read_csv(run / "episodes.csv")
     assert row["raw_return"] == row["revised_return"] and int(row["length"]) == 500
     assert [int(r["frame"]) for r in read_csv(run / "eval.csv")] == [1000, 1200]

@@ -22,6 +22,7 @@ import numpy as np
 __all__ = ["EpisodicMemory", "MemoryState", "TableState"]
 
 _MIN_RECENT = 4096
+_NEVER = 2**62  # an episode index later than any real one
 
 
 @dataclass(frozen=True)
@@ -139,11 +140,14 @@ class _Run:
         np.minimum(pos, n - 1, out=pos)
         return pos, hit.any(axis=1)
 
-    def insert(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, last=None) -> None:
-        """Insert sorted keys that are not in the run yet (with their ``last`` in a bounded memory)."""
+    def insert(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, last=None, track: bool = False):
+        """Insert sorted keys that are not in the run yet (with their ``last`` in a bounded memory).
+
+        With ``track``, returns the new positions of the entries that were there before."""
         fields = [("keys", keys), ("sums", sums), ("counts", counts)]
         if self.last is not None:
             fields.append(("last", last))
+        moved = np.arange(len(self)) if track else None
         if len(self) == 0:
             for name, new in fields:
                 setattr(self, name, new.copy())
@@ -158,7 +162,9 @@ class _Run:
                 out[at] = new
                 out[old] = cur
                 setattr(self, name, out)
+            moved = np.flatnonzero(old) if track else None
         self._build_directory()
+        return moved
 
 
 class _Table:
@@ -169,7 +175,8 @@ class _Table:
     every lookup) until the next merge compacts the runs, and is reset if its key comes back.
     """
 
-    __slots__ = ("main", "recent", "sum_a", "sum_w", "bounded", "n_dead", "hist", "oldest")
+    __slots__ = ("main", "recent", "sum_a", "sum_w", "bounded", "n_dead", "hist", "oldest", "recent_floor",
+                 "queue", "queue_last", "queue_horizon", "queue_next")  # fmt: skip
 
     def __init__(self, bounded: bool = False) -> None:
         self.bounded = bounded
@@ -182,6 +189,13 @@ class _Table:
         # so that an eviction finds its cut without sorting the table
         self.hist = np.zeros(1024 if bounded else 0, np.int64)
         self.oldest = 0
+        # bounded: no live pattern of the recent run was last updated before this episode
+        self.recent_floor = _NEVER
+        # bounded: the eviction queue, the live main-run patterns last updated up to episode
+        # queue_horizon, in eviction order (SPEC 11: last update, count, key) as of when it was built;
+        # an entry whose last update has changed since (updated, or evicted) is stale and skipped
+        self.queue: np.ndarray | None = None
+        self.queue_last = self.queue_horizon = self.queue_next = None
 
     def _run(self, indexed: bool = False) -> _Run:
         return _Run(indexed=indexed, last=np.empty(0, np.int64) if self.bounded else None)
@@ -217,41 +231,45 @@ class _Table:
         """
         pos_m, in_m, pos_r, in_r = located
         for run, pos, present in ((self.main, pos_m, in_m), (self.recent, pos_r, in_r)):
-            if self.bounded and present.any():  # tombstones that come back start afresh
-                dead = present.copy()
-                dead[present] = run.last[pos[present]] < 0
-                if dead.any():
-                    p = pos[dead]
-                    self._count(episode, int(dead.sum()))
-                    run.sums[p] = add[dead]
-                    run.counts[p] = cnt[dead]
-                    run.last[p] = episode
-                    w = 1.0 / (cnt[dead] + n0)
-                    self.sum_a += float((add[dead] * w).sum())
+            if not present.any():
+                continue
+            ip = np.flatnonzero(present)
+            p, a, c = pos[ip], add[ip], cnt[ip]
+            if self.bounded:
+                prev = run.last[p]
+                dead = prev < 0
+                if dead.any():  # tombstones that come back start afresh
+                    pd, ad, cd = p[dead], a[dead], c[dead]
+                    self._count(episode, pd.shape[0])
+                    run.sums[pd] = ad
+                    run.counts[pd] = cd
+                    run.last[pd] = episode
+                    w = 1.0 / (cd + n0)
+                    self.sum_a += float((ad * w).sum())
                     if n0:
                         self.sum_w += float(w.sum())
-                    self.n_dead -= int(dead.sum())
-                    present = present & ~dead
-            if present.any():
-                p = pos[present]
-                if n0 == 0.0:
-                    old = run.sums[p] / run.counts[p]
-                    run.sums[p] += add[present]
-                    run.counts[p] += cnt[present]
-                    self.sum_a += float((run.sums[p] / run.counts[p] - old).sum())
-                else:
-                    old_w = 1.0 / (run.counts[p] + n0)
-                    old = run.sums[p] * old_w
-                    run.sums[p] += add[present]
-                    run.counts[p] += cnt[present]
-                    new_w = 1.0 / (run.counts[p] + n0)
-                    self.sum_a += float((run.sums[p] * new_w - old).sum())
-                    self.sum_w += float((new_w - old_w).sum())
-                if self.bounded:  # (bincount: np.subtract.at is slow)
-                    prev = run.last[p]
-                    self.hist[: prev.max() + 1] -= np.bincount(prev, minlength=prev.max() + 1)
-                    self._count(episode, p.shape[0])
-                    run.last[p] = episode
+                    self.n_dead -= pd.shape[0]
+                    keep = ~dead
+                    p, a, c, prev = p[keep], a[keep], c[keep], prev[keep]
+                    if not p.shape[0]:
+                        continue
+            if n0 == 0.0:
+                old = run.sums[p] / run.counts[p]
+                run.sums[p] += a
+                run.counts[p] += c
+                self.sum_a += float((run.sums[p] / run.counts[p] - old).sum())
+            else:
+                old_w = 1.0 / (run.counts[p] + n0)
+                old = run.sums[p] * old_w
+                run.sums[p] += a
+                run.counts[p] += c
+                new_w = 1.0 / (run.counts[p] + n0)
+                self.sum_a += float((run.sums[p] * new_w - old).sum())
+                self.sum_w += float((new_w - old_w).sum())
+            if self.bounded:  # (bincount: np.subtract.at is slow)
+                self.hist[: prev.max() + 1] -= np.bincount(prev, minlength=prev.max() + 1)
+                self._count(episode, p.shape[0])
+                run.last[p] = episode
         new = ~(in_m | in_r)
         if new.any():
             new_cnt = cnt[new].astype(np.int64)
@@ -259,6 +277,7 @@ class _Table:
             if self.bounded:
                 last = np.full(new_cnt.shape[0], episode, np.int64)
                 self._count(episode, new_cnt.shape[0])
+                self.recent_floor = min(self.recent_floor, episode)
             self.recent.insert(u[new], add[new], new_cnt, last)
             if n0 == 0.0:
                 # a new key's average is g exactly (not g * count / count) when it adds the return
@@ -276,9 +295,10 @@ class _Table:
             self.hist = np.concatenate([self.hist, np.zeros(max(episode + 1, 2 * self.hist.shape[0]), np.int64)])
         self.hist[episode] += n
 
-    def evict(self, capacity: int, n0: float) -> None:
+    def evict(self, capacity: int, n0: float, episode: int) -> None:
         """SPEC 11: while more than ``capacity`` patterns are stored, evict the least recently updated
-        (ties: smaller count first, then smaller key); their averages leave the running sums."""
+        (ties: smaller count first, then smaller key); their averages leave the running sums.
+        ``episode``: the index of the episode just added (no pattern was updated later)."""
         excess = len(self) - capacity
         if excess <= 0:
             return
@@ -289,25 +309,29 @@ class _Table:
             if total >= excess:
                 break
             cut += 1
-        runs = (self.main, self.recent)
-        cands = [np.flatnonzero(r.last <= cut) for r in runs]  # one pass; tombstones (-1) dropped below
-        cands = [c[r.last[c] >= 0] for r, c in zip(runs, cands, strict=True)]
-        last = np.concatenate([r.last[c] for r, c in zip(runs, cands, strict=True)])
-        keys = np.concatenate([r.keys[c] for r, c in zip(runs, cands, strict=True)])
-        counts = np.concatenate([r.counts[c] for r, c in zip(runs, cands, strict=True)])
-        gone = np.lexsort((keys, counts, last))[:excess]
-        n_main = cands[0].shape[0]
-        main, recent = runs
-        i_m, i_r = cands[0][gone[gone < n_main]], cands[1][gone[gone >= n_main] - n_main]
+        main, recent = self.main, self.recent
+        if self.queue is None or cut > self.queue_horizon:
+            self._build_queue(cut, 32 * excess, episode)
+        if self.queue is not None:
+            i_m, i_r = self._pop_queue(excess), np.empty(0, np.intp)
+        else:  # the candidates reach into the recent run: scan both runs
+            cands = [np.flatnonzero((r.last <= cut) & (r.last >= 0)) for r in (main, recent)]
+            keys = np.concatenate([main.keys[cands[0]], recent.keys[cands[1]]])
+            counts = np.concatenate([main.counts[cands[0]], recent.counts[cands[1]]])
+            last = np.concatenate([main.last[cands[0]], recent.last[cands[1]]])
+            gone = np.lexsort((keys, counts, last))[:excess]
+            n_main = cands[0].shape[0]
+            i_m, i_r = cands[0][gone[gone < n_main]], cands[1][gone[gone >= n_main] - n_main]
         sums = np.concatenate([main.sums[i_m], recent.sums[i_r]])
         cnts = np.concatenate([main.counts[i_m], recent.counts[i_r]])
+        last = np.concatenate([main.last[i_m], recent.last[i_r]])
         if n0:
             w = 1.0 / (cnts + n0)
             self.sum_a -= float((sums * w).sum())
             self.sum_w -= float(w.sum())
         else:
             self.sum_a -= float((sums / cnts).sum())
-        self.hist[self.oldest : cut + 1] -= np.bincount(last[gone] - self.oldest, minlength=cut + 1 - self.oldest)
+        self.hist[self.oldest : cut + 1] -= np.bincount(last - self.oldest, minlength=cut + 1 - self.oldest)
         main.last[i_m] = -1
         recent.last[i_r] = -1
         self.n_dead += excess
@@ -316,22 +340,81 @@ class _Table:
         if self.n_dead > max(_MIN_RECENT, len(self)):  # mostly tombstones: compact now
             self.merge(n0)
 
+    def _build_queue(self, cut: int, target: int, episode: int) -> None:
+        """Queue the live main-run patterns of the oldest episodes, about ``target`` of them and at
+        least those up to ``cut``, in eviction order: one scan of the main run serves the evictions
+        of many episodes (the next ones update patterns after ``episode``, past the queue's horizon).
+        Only possible while the recent run holds none of them (else no queue)."""
+        horizon, total = cut, int(self.hist[self.oldest : cut + 1].sum())
+        while total < target and horizon + 1 < min(episode + 1, self.recent_floor):
+            horizon += 1
+            total += int(self.hist[horizon])
+        if horizon >= self.recent_floor:
+            self.queue = None
+            return
+        main = self.main
+        c = np.flatnonzero((main.last <= horizon) & (main.last >= 0))  # in key order: the run is sorted
+        last, counts = main.last[c], main.counts[c]
+        if counts.size and counts.max() < 2**32 and horizon < 2**31:  # one stable sort of (last, count)
+            order = np.argsort((last << 32) | counts, kind="stable")
+        else:
+            order = np.lexsort((counts, last))  # (lexsort is stable: ties stay in key order)
+        self.queue = c[order]
+        self.queue_last = main.last[self.queue]
+        self.queue_horizon, self.queue_next = horizon, 0
+
+    def _pop_queue(self, n: int) -> np.ndarray:
+        """Main-run positions of the next ``n`` live entries of the eviction queue (stale ones skipped).
+
+        The queue holds every live pattern last updated up to its horizon (an update since moves a
+        pattern past the horizon, a new pattern starts past it), so its first ``n`` live entries
+        are the ``n`` least recently updated patterns of the table when the cut is within it.
+        """
+        queue, queue_last, at, taken = self.queue, self.queue_last, self.queue_next, []
+        while n:
+            if at >= queue.shape[0]:
+                raise RuntimeError("eviction queue exhausted before its horizon: memory bookkeeping is broken")
+            chunk = slice(at, min(at + n + n // 2 + 16, queue.shape[0]))
+            live = np.flatnonzero(self.main.last[queue[chunk]] == queue_last[chunk])[:n]
+            taken.append(queue[chunk][live])
+            n -= live.shape[0]
+            at = chunk.start + int(live[-1]) + 1 if n == 0 else chunk.stop
+        self.queue_next = at
+        return np.concatenate(taken)
+
     def merge(self, n0: float) -> None:
-        """Fold the recent run into the main run (dropping tombstones), and recompute the running sums exactly."""
-        r = self.recent
+        """Fold the recent run into the main run, and recompute the running sums exactly.
+
+        Tombstones are dropped once they are more than a quarter of the live patterns (copying the
+        main run to drop a few is what would cost); until then they ride along."""
+        r, queue = self.recent, self.queue
+        if queue is not None:  # the eviction queue's live entries, to follow to their new positions
+            queue, queue_last = queue[self.queue_next :], self.queue_last[self.queue_next :]
+            live = self.main.last[queue] == queue_last
+            queue, queue_last = queue[live], queue_last[live]
         if self.bounded and self.n_dead:
             keep_m, keep_r = self.main.last >= 0, r.last >= 0
             m = self.main
-            self.main = _Run(m.keys[keep_m], m.sums[keep_m], m.counts[keep_m], indexed=True, last=m.last[keep_m])
+            self.main = _Run(m.keys[keep_m], m.sums[keep_m], m.counts[keep_m], last=m.last[keep_m])
+            self.main.indexed = True  # (its directory is built once, by the insert below)
             r = _Run(r.keys[keep_r], r.sums[keep_r], r.counts[keep_r], last=r.last[keep_r])
             self.n_dead = 0
-        self.main.insert(r.keys, r.sums, r.counts, r.last)
+            if queue is not None:
+                queue = (np.cumsum(keep_m) - 1)[queue]
+        moved = self.main.insert(r.keys, r.sums, r.counts, r.last, track=queue is not None)
         self.recent = self._run()
+        self.recent_floor = _NEVER
+        if queue is not None:  # (the queue's horizon stays: every pattern up to it is still in the main run)
+            self.queue, self.queue_last, self.queue_next = moved[queue], queue_last, 0
+        sums, counts = self.main.sums, self.main.counts
+        if self.n_dead:  # the tombstones left in the run
+            live = self.main.last >= 0
+            sums, counts = sums[live], counts[live]
         if n0 == 0.0:
-            self.sum_a = float((self.main.sums / self.main.counts).sum())
+            self.sum_a = float((sums / counts).sum())
         else:
-            w = 1.0 / (self.main.counts + n0)
-            self.sum_a, self.sum_w = float((self.main.sums * w).sum()), float(w.sum())
+            w = 1.0 / (counts + n0)
+            self.sum_a, self.sum_w = float((sums * w).sum()), float(w.sum())
 
     def state(self) -> TableState:
         m, r = self.main, self.recent
@@ -384,6 +467,8 @@ class _Table:
             live = last[last >= 0]
             t.hist = np.bincount(live, minlength=1024).astype(np.int64)
             t.oldest = int(live.min()) if live.size else 0
+            live_recent = last[k:][last[k:] >= 0]
+            t.recent_floor = int(live_recent.min()) if live_recent.size else _NEVER
         return t
 
 
@@ -544,7 +629,7 @@ class EpisodicMemory:
             if u.shape[0]:
                 table.add(u, total, cnt, located, self.prior, g if values is None else None, episode)
             if self.capacity is not None:
-                table.evict(self.capacity, self.prior)
+                table.evict(self.capacity, self.prior, episode)
         return out
 
     def add_episode(self, keys: np.ndarray, episode_return: float, values: np.ndarray | None = None) -> None:

@@ -92,10 +92,10 @@ BACKBONE_DEFAULTS: dict[str, dict] = {
     "rainbow": dict(learning_rate=6.25e-5, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=10,
                     n_steps=3, target_update=500, mode="hidden", tau=0.005),
     # DrQ-v2 (Yarats et al. 2021), counted in frames (action repeat 2): 4000 seed frames, an update every
-    # 2 frames, n-step 3, lr 1e-4, batch 256, tau 0.01; the buffer holds 250k agent steps (500k frames:
-    # the paper's budget) as single 84x84 frames, 5.3 GB when full; exploration std 1 -> 0.1 over 200k
-    # frames (their "easy" tasks; 1M for the "medium" cheetah-run)
-    "drqv2": dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000, train_freq=2,
+    # 4 frames (their update_every_steps: 2 counts agent steps), n-step 3, lr 1e-4, batch 256, tau 0.01;
+    # the buffer holds 250k agent steps (500k frames: the paper's budget) as single 84x84 frames, 5.3 GB
+    # when full; exploration std 1 -> 0.1 over 200k frames (their "easy" tasks; 1M for cheetah-run)
+    "drqv2": dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000, train_freq=4,
                   n_steps=3, mode="hidden", tau=0.01),
 }  # fmt: skip
 DRQV2_MEDIUM = ("cheetah-run",)  # DrQ-v2's "medium" tasks among the presets: a longer exploration schedule
