@@ -194,24 +194,34 @@ VARIANTS = {
 }
 
 
-def measure_variants(steps: int, seed: int = 0) -> list[dict]:
+def measure_variants(steps: int, seed: int = 0, repeats: int = 3, settings: list[str] | None = None) -> list[dict]:
     """us per env step and bytes per pattern of each setting on the Hopper-like traces.
 
     Every core processes the same episodes, in turn within each episode (the order rotated from
-    one episode to the next), so the ratios to the default compare like with like.
+    one episode to the next), so the ratios to the default compare like with like. The whole
+    sequence runs ``repeats`` times with fresh cores, and each episode's time is its fastest pass
+    (as ``timeit`` takes the minimum): on a loaded machine one pass's ratios vary by +-0.1.
+    ``settings``: the ones to measure beside the default (all of ``VARIANTS`` by default); with
+    fewer, the cores share the CPU's caches with fewer others.
     """
     obs_dim, act_dim, obs_bound, act_high, length = 11, 3, 10.0, 1.0, 1000
     low = np.concatenate([-obs_bound * np.ones(obs_dim), -act_high * np.ones(act_dim)])
-    cores = {n: Necsa(low, -low, grid=5, order=3, epsilon=1.0, seed=seed, **kw) for n, kw in VARIANTS.items()}
-    seconds = dict.fromkeys(cores, 0.0)
-    names = list(cores)
     n_eps = steps // length
-    gen = traces(n_eps, length, obs_dim, act_dim, obs_bound / 4, act_high, seed)
-    for i, (x, r) in enumerate(tqdm(gen, total=n_eps, desc="variants", unit="ep", leave=False)):
-        for name in names[i % len(names) :] + names[: i % len(names)]:
-            t0 = time.perf_counter()
-            cores[name].process_episode(x, r)
-            seconds[name] += time.perf_counter() - t0
+    episodes = list(traces(n_eps, length, obs_dim, act_dim, obs_bound / 4, act_high, seed))
+    names = ["default"] + [n for n in VARIANTS if n != "default" and (settings is None or n in settings)]
+    times = {n: np.full((repeats, n_eps), np.inf) for n in names}
+    bar = tqdm(total=repeats * n_eps, desc="variants", unit="ep", leave=False)
+    for rep in range(repeats):
+        cores = {n: Necsa(low, -low, grid=5, order=3, epsilon=1.0, seed=seed, **VARIANTS[n]) for n in names}
+        for i, (x, r) in enumerate(episodes):
+            k = (i + rep) % len(names)
+            for name in names[k:] + names[:k]:
+                t0 = time.perf_counter()
+                cores[name].process_episode(x, r)
+                times[name][rep, i] = time.perf_counter() - t0
+            bar.update()
+    bar.close()
+    seconds = {n: float(t.min(axis=0).sum()) for n, t in times.items()}
     base_t, base_b = seconds["default"], cores["default"].memory.nbytes / len(cores["default"].memory)
     out = []
     for name, core in cores.items():
@@ -219,6 +229,7 @@ def measure_variants(steps: int, seed: int = 0) -> list[dict]:
         out.append({
             "setting": name,
             "us_per_step": seconds[name] / (n_eps * length) * 1e6,
+            "repeats": repeats,
             "time_ratio": seconds[name] / base_t,
             "patterns": len(core.memory),
             "patterns_all_orders": sum(core.memory.table_sizes()),
@@ -330,6 +341,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/core.json"))
     ap.add_argument("--variants-steps", type=int, default=300_000, help="steps per setting of SPEC 8/10")
     ap.add_argument("--variants-only", action="store_true", help="measure only the settings (into --out)")
+    ap.add_argument("--variants-repeats", type=int, default=3, help="passes per setting (each episode's fastest)")
+    ap.add_argument("--settings", nargs="+", choices=[n for n in VARIANTS if n != "default"],
+                    help="measure only these settings beside the default (default: all)")
     ap.add_argument("--load-only", action="store_true", help="measure only Necsa.load of 5M patterns (into --out)")
     args = ap.parse_args()
     if args.load_only:
@@ -340,7 +354,7 @@ def main() -> None:
         print(f"wrote {args.out}")
         return
     if args.variants_only:
-        rows = measure_variants(args.variants_steps)
+        rows = measure_variants(args.variants_steps, repeats=args.variants_repeats, settings=args.settings)
         auto = measure_auto(args.variants_steps)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         out = {"date": time.strftime("%Y-%m-%d"), "variants": rows, "auto_abstraction": auto}
@@ -358,7 +372,7 @@ def main() -> None:
             measure_suite("humanoid", 348, 17, 6.0, 0.4, 6, 3, 24, args.steps, args.humanoid_plain_steps, 0),
         ],
         "one_million_patterns": memory_at_one_million(),
-        "variants": measure_variants(args.variants_steps),
+        "variants": measure_variants(args.variants_steps, repeats=args.variants_repeats),
         "auto_abstraction": measure_auto(args.variants_steps),
         "load": measure_load(),
     }

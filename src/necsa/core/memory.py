@@ -22,6 +22,8 @@ import numpy as np
 __all__ = ["EpisodicMemory", "MemoryState", "TableState"]
 
 _MIN_RECENT = 4096
+# the last-update episode of each pattern of a bounded memory, in memory (saved as int64)
+_LAST = np.int32
 _NEVER = 2**62  # an episode index later than any real one
 
 
@@ -198,7 +200,7 @@ class _Table:
         self.queue_last = self.queue_horizon = self.queue_next = None
 
     def _run(self, indexed: bool = False) -> _Run:
-        return _Run(indexed=indexed, last=np.empty(0, np.int64) if self.bounded else None)
+        return _Run(indexed=indexed, last=np.empty(0, _LAST) if self.bounded else None)
 
     def __len__(self) -> int:
         return len(self.main) + len(self.recent) - self.n_dead
@@ -275,7 +277,7 @@ class _Table:
             new_cnt = cnt[new].astype(np.int64)
             last = None
             if self.bounded:
-                last = np.full(new_cnt.shape[0], episode, np.int64)
+                last = np.full(new_cnt.shape[0], episode, _LAST)
                 self._count(episode, new_cnt.shape[0])
                 self.recent_floor = min(self.recent_floor, episode)
             self.recent.insert(u[new], add[new], new_cnt, last)
@@ -354,7 +356,7 @@ class _Table:
             return
         main = self.main
         c = np.flatnonzero((main.last <= horizon) & (main.last >= 0))  # in key order: the run is sorted
-        last, counts = main.last[c], main.counts[c]
+        last, counts = main.last[c].astype(np.int64), main.counts[c]
         if counts.size and counts.max() < 2**32 and horizon < 2**31:  # one stable sort of (last, count)
             order = np.argsort((last << 32) | counts, kind="stable")
         else:
@@ -425,7 +427,7 @@ class _Table:
             main_size=len(m),
             sum_of_averages=self.sum_a,
             sum_of_weights=self.sum_w,
-            last=np.concatenate([m.last, r.last]) if self.bounded else None,
+            last=np.concatenate([m.last, r.last]).astype(np.int64) if self.bounded else None,
         )
 
     @classmethod
@@ -458,7 +460,7 @@ class _Table:
             raise ValueError("memory's last-update array does not fit its keys: the file is corrupt")
         t = cls(bounded=last is not None)
         own = (lambda a: a.copy()) if copy else (lambda a: a)
-        lm, lr = (None, None) if last is None else (own(last[:k]), own(last[k:]))
+        lm, lr = (None, None) if last is None else (last[:k].astype(_LAST), last[k:].astype(_LAST))
         t.main = _Run(own(keys[:k]), own(sums[:k]), own(counts[:k]), indexed=True, last=lm)
         t.recent = _Run(own(keys[k:]), own(sums[k:]), own(counts[k:]), last=lr)
         t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
