@@ -342,8 +342,12 @@ def main() -> None:
     ap.add_argument("--variants-steps", type=int, default=300_000, help="steps per setting of SPEC 8/10")
     ap.add_argument("--variants-only", action="store_true", help="measure only the settings (into --out)")
     ap.add_argument("--variants-repeats", type=int, default=3, help="passes per setting (each episode's fastest)")
-    ap.add_argument("--settings", nargs="+", choices=[n for n in VARIANTS if n != "default"],
-                    help="measure only these settings beside the default (default: all)")
+    ap.add_argument(
+        "--settings",
+        nargs="+",
+        choices=[n for n in VARIANTS if n != "default"],
+        help="measure only these settings beside the default (default: all)",
+    )
     ap.add_argument("--load-only", action="store_true", help="measure only Necsa.load of 5M patterns (into --out)")
     args = ap.parse_args()
     if args.load_only:

@@ -154,15 +154,20 @@ def test_random_long_episodes_with_many_patterns():
     core, _ = run_both(episodes, low, high, grid=3, order=3, epsilon=1.0)
     assert len(core.memory) > 100
 
+
 @pytest.mark.parametrize("capacity,prior", [(60, 0.0), (150, 1.0), (400, 0.0)])
 def test_bounded_memory_both_eviction_paths(monkeypatch, capacity, prior):
     """SPEC 11 over many episodes: evictions served by the eviction queue (one scan of the main run
     for many episodes) and by the scan of both runs give the reference's memory after every episode."""
-    calls = {"queue": 0, "evict": 0}
-    table = memory_module._Table
-    pop, evict = table._pop_queue, table.evict
-    monkeypatch.setattr(table, "_pop_queue", lambda self, n: calls.__setitem__("queue", calls["queue"] + 1) or pop(self, n))
-    monkeypatch.setattr(table, "evict", lambda self, *a: calls.__setitem__("evict", calls["evict"] + 1) or evict(self, *a))
+    calls = {"_pop_queue": 0, "evict": 0}
+    for name in calls:  # count the calls of both
+        method = getattr(memory_module._Table, name)
+
+        def counted(self, *args, _method=method, _name=name):
+            calls[_name] += 1
+            return _method(self, *args)
+
+        monkeypatch.setattr(memory_module._Table, name, counted)
     rng = np.random.default_rng(capacity)
     low, high = -np.ones(3), np.ones(3)
     episodes = []
@@ -176,7 +181,7 @@ def test_bounded_memory_both_eviction_paths(monkeypatch, capacity, prior):
         if i % 10 == 9:
             check_memory_matches(core, ref, episodes[: i + 1])
     assert len(core.memory) == capacity
-    assert 0 < calls["queue"] < calls["evict"]  # both paths were taken
+    assert 0 < calls["_pop_queue"] < calls["evict"]  # both paths were taken
 
 
 def test_hashed_cell_keys_match_reference():

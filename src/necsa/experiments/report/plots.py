@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from necsa.experiments.report.runs import Run, by_method, file_name, fmt_value
-from necsa.experiments.report.statistics import bootstrap_band, common_curves
+from necsa.experiments.report.statistics import bootstrap_band, common_curves, global_seed
 
 __all__ = ["plot_curves", "plot_aggregates", "plot_ablations", "plot_density"]
 
@@ -74,7 +74,8 @@ def plot_aggregates(scores: dict[str, np.ndarray], agg: dict, out: Path, reps: i
 
     top = max(1.0, max(float(s.max()) for s in scores.values()))
     taus = np.linspace(min(0.0, min(float(s.min()) for s in scores.values())), top * 1.05, 81)
-    profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
+    with global_seed(0):  # (rliable's bootstrap draws from numpy's global generator)
+        profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
     from matplotlib.lines import Line2D
 
     colors = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(methods)}

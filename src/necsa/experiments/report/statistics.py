@@ -21,7 +21,10 @@ from __future__ import annotations
 import json
 import math
 import warnings
+import zlib
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -206,21 +209,49 @@ def normalized_scores(
     return scores, tasks, refs
 
 
+@contextmanager
+def global_seed(seed: int) -> Iterator[None]:
+    """Seed numpy's global generator for a block, and give the caller's state back after it.
+
+    rliable's stratified bootstraps draw from it (``np.random.choice``) and ignore their
+    ``random_state`` argument, so this is how their intervals are made reproducible.
+    """
+    saved = np.random.get_state()  # noqa: NPY002
+    np.random.seed(seed % 2**32)  # noqa: NPY002
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
+
+
+def _seed_for(seed: int, name: str) -> int:
+    """The bootstrap's seed for one method or pair: from the seed and the name alone, so a method's
+    intervals do not change when other methods join the report."""
+    return (seed + zlib.crc32(name.encode())) % 2**32
+
+
 def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, Any]:
-    """IQM and mean with stratified-bootstrap 95% intervals, and P(NECSA-X > X) (rliable)."""
+    """IQM and mean with stratified-bootstrap 95% intervals, and P(NECSA-X > X) (rliable).
+
+    Each method (and each pair) is resampled with its own random state (``seed`` and its name), so
+    the figures of a method are the same in every report that holds its runs.
+    """
     from rliable import library as rly
     from rliable import metrics
 
     if not scores:
         return {}
     warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
-    rs = np.random.RandomState(seed)  # noqa: NPY002 (rliable takes a RandomState)
-    point, ci = rly.get_interval_estimates(
-        scores,
-        lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)]),
-        reps=reps,
-        random_state=rs,
-    )
+
+    def estimates(groups: dict[str, Any], fn) -> tuple[dict, dict]:
+        point, ci = {}, {}
+        for name, x in groups.items():
+            with global_seed(_seed_for(seed, name)):
+                p, c = rly.get_interval_estimates({name: x}, fn, reps=reps)
+            point[name], ci[name] = p[name], c[name]
+        return point, ci
+
+    point, ci = estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)]))
     out: dict[str, Any] = {
         m: {
             "iqm": float(point[m][0]),
@@ -238,7 +269,7 @@ def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -
             if backbone in scores:
                 pairs[f"{m} > {backbone}"] = (scores[m], scores[backbone])
     if pairs:
-        p, pci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps, random_state=rs)
+        p, pci = estimates(pairs, metrics.probability_of_improvement)
         out["probability_of_improvement"] = {
             k: {"p": float(np.ravel(p[k])[0]), "ci": np.ravel(pci[k]).astype(float).tolist()} for k in pairs
         }
