@@ -1,7 +1,8 @@
 """NECSA-DrQ-v2 against DrQ-v2 on DMControl from pixels (issue 11), through `necsa sweep` and `necsa report`.
 
     python benchmarks/dmc.py --device cuda                       # the paper's 3 tasks, 500k frames, 5 seeds
-    python benchmarks/dmc.py --learning-check --frames 10000     # cartpole-balance, 1 seed each, side by side
+    python benchmarks/dmc.py --learning-check --frames 7000      # cartpole-balance, 1 seed each, side by side
+    python benchmarks/dmc.py --learning-check --frames 14000 --batch-size 64   # more updates in the hour
     python benchmarks/dmc.py --render-fps                        # 84x84 frames per second, exact and fast
 
 The paper's tasks are cartpole-balance, hopper-stand and walker-walk; every run is DrQ-v2 with the
@@ -58,6 +59,8 @@ def main() -> int:
     p.add_argument("--out", help="runs directory (default benchmarks/results/runs/dmc or .../dmc_check)")
     p.add_argument("--report", help="report directory (default benchmarks/results/dmc or .../dmc_check)")
     p.add_argument("--learning-check", action="store_true", help="cartpole-balance, seed 0, NECSA on and off")
+    p.add_argument("--batch-size", type=int, help="DrQ-v2's batch (default the authors' 256; on a CPU, 64 makes an "
+                   "update about 5 times cheaper, so more of them fit in an hour)")  # fmt: skip
     p.add_argument("--render-fps", action="store_true", help="measure rendering speed and stop")
     args = p.parse_args()
     if args.render_fps:
@@ -70,7 +73,8 @@ def main() -> int:
     envs = [f"dm_control/{t}-v0" for t in tasks]
     failed = necsa("sweep", "--env", *envs, "--algo", "drqv2", "--necsa", "on", "off", "--seeds", seeds,
                    "--steps", str(args.frames), "--eval-every", str(args.eval_every), "--device", args.device,
-                   "--out", out, "--workers", str(args.workers))  # fmt: skip
+                   "--out", out, "--workers", str(args.workers),
+                   *(["--set", f"batch_size={args.batch_size}"] if args.batch_size else []))  # fmt: skip
     failed |= necsa("report", out, "--out", report, "--normalize", "runs")
     return 1 if failed else 0
 
