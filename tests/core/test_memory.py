@@ -76,3 +76,22 @@ def test_nbytes_per_pattern():
     assert np.shares_memory(
         m._tables[-1].main.keys, m._tables[-1].main._padded
     )  # the padded lookup copy is the key array
+
+
+def test_bounded_memory_refuses_episode_indices_beyond_int32():
+    """A bounded memory keeps each pattern's last-update episode as int32: past it, a named error, and
+    a file whose indices do not fit is corrupt (not wrapped around)."""
+    m = EpisodicMemory(capacity=5)
+    m.add_episode(np.array([1, 2, 3], dtype=np.uint64), 1.0)
+    m.n_episodes = memory_module._MAX_EPISODES
+    before = m.state()
+    with pytest.raises(ValueError, match="at most 2147483647 episodes"):
+        m.add_episode(np.array([4], dtype=np.uint64), 2.0)
+    assert len(m) == 3 and m.g_max == 1.0 and m.state().n_episodes == before.n_episodes
+    state = EpisodicMemory(capacity=5)
+    state.add_episode(np.array([1, 2], dtype=np.uint64), 1.0)
+    s = state.state()
+    table = s.tables[0]
+    bad = type(table)(**{**table.__dict__, "last": np.array([0, 2**31], dtype=np.int64)})
+    with pytest.raises(ValueError, match="last-update array"):
+        EpisodicMemory.from_state(type(s)(**{**s.__dict__, "tables": (bad,)}), capacity=5)

@@ -24,6 +24,7 @@ __all__ = ["EpisodicMemory", "MemoryState", "TableState"]
 _MIN_RECENT = 4096
 # the last-update episode of each pattern of a bounded memory, in memory (saved as int64)
 _LAST = np.int32
+_MAX_EPISODES = 2**31 - 1  # episodes a bounded memory can count
 _NEVER = 2**62  # an episode index later than any real one
 
 
@@ -456,7 +457,8 @@ class _Table:
         if not (math.isfinite(state.sum_of_averages) and math.isfinite(state.sum_of_weights)):
             raise ValueError("memory's running sums are not finite: the file is corrupt")
         last = None if state.last is None else np.asarray(state.last)
-        if last is not None and (last.dtype != np.int64 or last.shape != keys.shape or (n and last.min() < -1)):
+        if last is not None and (last.dtype != np.int64 or last.shape != keys.shape
+                                 or (n and (last.min() < -1 or last.max() >= _MAX_EPISODES))):  # fmt: skip
             raise ValueError("memory's last-update array does not fit its keys: the file is corrupt")
         t = cls(bounded=last is not None)
         own = (lambda a: a.copy()) if copy else (lambda a: a)
@@ -623,6 +625,8 @@ class EpisodicMemory:
         if not add:
             return out
         episode = self.n_episodes  # this episode's index, the last update of its patterns
+        if self.capacity is not None and episode >= _MAX_EPISODES:
+            raise ValueError(f"a bounded memory holds at most {_MAX_EPISODES} episodes; start a new memory")
         self.g_min = min(self.g_min, lo)
         self.g_max = max(self.g_max, hi)
         self.n_episodes += 1
