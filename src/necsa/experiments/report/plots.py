@@ -40,7 +40,7 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
         units = {r.unit for group in methods.values() for r in group}
         ax.set_xlabel("environment frames" if units == {"frame"} else "environment steps")
         ax.set_ylabel("evaluation return")
-        ax.set_title(f"{env} (mean over seeds, 95% bootstrap CI)")
+        ax.set_title(f"{env}\nmean over seeds, 95% bootstrap CI", fontsize=10)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()

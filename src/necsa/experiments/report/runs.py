@@ -23,6 +23,7 @@ import numpy as np
 from necsa.experiments.train import NECSA_ONLY
 
 __all__ = [
+    "ALGO_NAMES",
     "NOT_METHOD",
     "NECSA_ONLY_SET",
     "Run",
@@ -39,8 +40,9 @@ __all__ = [
 ]
 
 
-# settings that do not make two runs different methods
-NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "device", "checkpoint_every", "eval_episodes"}
+# settings that do not change what is learned (the evaluation cadence and size, where and how a run
+# runs): runs that differ only in these are the same method
+NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "device", "checkpoint_every", "eval_episodes", "eval_every"}
 
 
 NECSA_ONLY_SET = set(NECSA_ONLY)
@@ -226,8 +228,12 @@ def fmt_value(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
+# how the papers write each backbone's name
+ALGO_NAMES = {"td3": "TD3", "ddpg": "DDPG", "dqn": "DQN", "rainbow": "Rainbow", "drqv2": "DrQ-v2"}
+
+
 def kind_of(config: dict) -> str:
-    algo = str(config["algo"]).upper()
+    algo = ALGO_NAMES.get(str(config["algo"]), str(config["algo"]).upper())
     return f"NECSA-{algo}" if config.get("necsa", True) else algo
 
 
