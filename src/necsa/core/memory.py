@@ -358,7 +358,7 @@ class _Table:
         main = self.main
         c = np.flatnonzero((main.last <= horizon) & (main.last >= 0))  # in key order: the run is sorted
         last, counts = main.last[c].astype(np.int64), main.counts[c]
-        if counts.size and counts.max() < 2**32 and horizon < 2**31:  # one stable sort of (last, count)
+        if counts.size and counts.max() < 2**32:  # one stable sort of (last, count); last < 2^31 (int32)
             order = np.argsort((last << 32) | counts, kind="stable")
         else:
             order = np.lexsort((counts, last))  # (lexsort is stable: ties stay in key order)
@@ -386,10 +386,7 @@ class _Table:
         return np.concatenate(taken)
 
     def merge(self, n0: float) -> None:
-        """Fold the recent run into the main run, and recompute the running sums exactly.
-
-        Tombstones are dropped once they are more than a quarter of the live patterns (copying the
-        main run to drop a few is what would cost); until then they ride along."""
+        """Fold the recent run into the main run (dropping tombstones), and recompute the running sums exactly."""
         r, queue = self.recent, self.queue
         if queue is not None:  # the eviction queue's live entries, to follow to their new positions
             queue, queue_last = queue[self.queue_next :], self.queue_last[self.queue_next :]
@@ -409,15 +406,11 @@ class _Table:
         self.recent_floor = _NEVER
         if queue is not None:  # (the queue's horizon stays: every pattern up to it is still in the main run)
             self.queue, self.queue_last, self.queue_next = moved[queue], queue_last, 0
-        sums, counts = self.main.sums, self.main.counts
-        if self.n_dead:  # the tombstones left in the run
-            live = self.main.last >= 0
-            sums, counts = sums[live], counts[live]
         if n0 == 0.0:
-            self.sum_a = float((sums / counts).sum())
+            self.sum_a = float((self.main.sums / self.main.counts).sum())
         else:
-            w = 1.0 / (counts + n0)
-            self.sum_a, self.sum_w = float((sums * w).sum()), float(w.sum())
+            w = 1.0 / (self.main.counts + n0)
+            self.sum_a, self.sum_w = float((self.main.sums * w).sum()), float(w.sum())
 
     def state(self) -> TableState:
         m, r = self.main, self.recent
