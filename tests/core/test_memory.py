@@ -95,3 +95,22 @@ def test_bounded_memory_refuses_episode_indices_beyond_int32():
     bad = type(table)(**{**table.__dict__, "last": np.array([0, 2**31], dtype=np.int64)})
     with pytest.raises(ValueError, match="last-update array"):
         EpisodicMemory.from_state(type(s)(**{**s.__dict__, "tables": (bad,)}), capacity=5)
+
+
+@pytest.mark.parametrize("max_count", [3, 5000, 2**40])  # the 16-bit radix, the 64-bit and the lexsort paths
+def test_eviction_queue_is_in_eviction_order(max_count):
+    """SPEC 11's order (last update, then count, then key) for every way the queue sorts."""
+    rng = np.random.default_rng(max_count % 1000)
+    n = 3000
+    keys = np.unique(rng.integers(0, 2**63, n, dtype=np.uint64))
+    n = keys.shape[0]
+    counts = rng.integers(1, max_count + 1, n, dtype=np.int64)
+    counts[rng.integers(0, n, 5)] = max_count
+    last = rng.integers(-1, 40, n, dtype=np.int64)  # -1: tombstones, never queued
+    state = memory_module.TableState(keys=keys, sums=np.ones(n), counts=counts, main_size=n,
+                                     sum_of_averages=0.0, sum_of_weights=0.0, last=last)  # fmt: skip
+    t = memory_module._Table.from_state(state)
+    t._build_queue(cut=int(last.max()), target=n, episode=int(last.max()))
+    live = np.flatnonzero(last >= 0)
+    expected = live[np.lexsort((keys[live], counts[live], last[live]))]
+    np.testing.assert_array_equal(t.queue, expected)

@@ -174,8 +174,8 @@ class _Table:
     """The patterns of one order: two sorted runs and the running sums behind their mean score.
 
     A bounded table (``bounded=True``, SPEC section 11) also keeps, per pattern, the episode that
-    last updated it; an evicted pattern stays in its run as a tombstone (``last = -1``, absent to
-    every lookup) until the next merge compacts the runs, and is reset if its key comes back.
+    last updated it; an evicted pattern stays in its run as a tombstone (``last = -1`` and count 0,
+    absent to every lookup) until the next merge compacts the runs, and is reset if its key comes back.
     """
 
     __slots__ = ("main", "recent", "sum_a", "sum_w", "bounded", "n_dead", "hist", "oldest", "recent_floor",
@@ -220,9 +220,8 @@ class _Table:
         s = np.where(in_m, main.sums[pos_m] if len(main) else 0.0, recent.sums[pos_r] if len(recent) else 0.0)
         c = np.where(in_m, main.counts[pos_m] if len(main) else 1, recent.counts[pos_r] if len(recent) else 1)
         found = in_m | in_r
-        if self.n_dead:  # a tombstone (an evicted pattern not compacted away yet) is absent
-            last = np.where(in_m, main.last[pos_m] if len(main) else -1, recent.last[pos_r] if len(recent) else -1)
-            found &= last >= 0
+        if self.n_dead:  # a tombstone (an evicted pattern not compacted away yet) has count 0: absent
+            found &= c > 0
         c[~found] = 1
         return s, c, found
 
@@ -316,7 +315,8 @@ class _Table:
         if self.queue is None or cut > self.queue_horizon:
             self._build_queue(cut, 32 * excess, episode)
         if self.queue is not None:
-            i_m, i_r = self._pop_queue(excess), np.empty(0, np.intp)
+            i_m, i_r = self._pop_queue(excess), None
+            sums, cnts, last = main.sums[i_m], main.counts[i_m], main.last[i_m]
         else:  # the candidates reach into the recent run: scan both runs
             cands = [np.flatnonzero((r.last <= cut) & (r.last >= 0)) for r in (main, recent)]
             keys = np.concatenate([main.keys[cands[0]], recent.keys[cands[1]]])
@@ -325,9 +325,8 @@ class _Table:
             gone = np.lexsort((keys, counts, last))[:excess]
             n_main = cands[0].shape[0]
             i_m, i_r = cands[0][gone[gone < n_main]], cands[1][gone[gone >= n_main] - n_main]
-        sums = np.concatenate([main.sums[i_m], recent.sums[i_r]])
-        cnts = np.concatenate([main.counts[i_m], recent.counts[i_r]])
-        last = np.concatenate([main.last[i_m], recent.last[i_r]])
+            sums = np.concatenate([main.sums[cands[0]], recent.sums[cands[1]]])[gone]
+            cnts, last = counts[gone], last[gone]
         if n0:
             w = 1.0 / (cnts + n0)
             self.sum_a -= float((sums * w).sum())
@@ -335,8 +334,9 @@ class _Table:
         else:
             self.sum_a -= float((sums / cnts).sum())
         self.hist[self.oldest : cut + 1] -= np.bincount(last - self.oldest, minlength=cut + 1 - self.oldest)
-        main.last[i_m] = -1
-        recent.last[i_r] = -1
+        for run, i in ((main, i_m), (recent, i_r)):
+            if i is not None:
+                run.last[i], run.counts[i] = -1, 0  # (count 0: the tombstone mark that lookups read)
         self.n_dead += excess
         while self.oldest < self.hist.shape[0] - 1 and self.hist[self.oldest] == 0:
             self.oldest += 1
@@ -357,8 +357,11 @@ class _Table:
             return
         main = self.main
         c = np.flatnonzero((main.last <= horizon) & (main.last >= 0))  # in key order: the run is sorted
-        last, counts = main.last[c].astype(np.int64), main.counts[c]
-        if counts.size and counts.max() < 2**32:  # one stable sort of (last, count); last < 2^31 (int32)
+        last, counts = main.last[c].astype(np.int64) - self.oldest, main.counts[c]
+        top = int(counts.max()) + 1 if counts.size else 1
+        if (horizon - self.oldest + 1) * top <= 2**16:  # one stable sort of (last, count), radix on 16 bits
+            order = np.argsort((last * top + counts).astype(np.uint16), kind="stable")
+        elif top <= 2**32:  # on 64 bits: last - oldest < 2^31 (int32)
             order = np.argsort((last << 32) | counts, kind="stable")
         else:
             order = np.lexsort((counts, last))  # (lexsort is stable: ties stay in key order)
@@ -414,10 +417,11 @@ class _Table:
 
     def state(self) -> TableState:
         m, r = self.main, self.recent
+        counts = np.concatenate([m.counts, r.counts])
         return TableState(
             keys=np.concatenate([m.keys, r.keys]),
             sums=np.concatenate([m.sums, r.sums]),
-            counts=np.concatenate([m.counts, r.counts]),
+            counts=np.maximum(counts, 1) if self.n_dead else counts,  # (a tombstone's 0 is saved as 1)
             main_size=len(m),
             sum_of_averages=self.sum_a,
             sum_of_weights=self.sum_w,
@@ -456,6 +460,8 @@ class _Table:
         t = cls(bounded=last is not None)
         own = (lambda a: a.copy()) if copy else (lambda a: a)
         lm, lr = (None, None) if last is None else (last[:k].astype(_LAST), last[k:].astype(_LAST))
+        if last is not None and (last < 0).any():  # tombstones: count 0 in memory (a new array)
+            counts = np.where(last < 0, 0, counts)
         t.main = _Run(own(keys[:k]), own(sums[:k]), own(counts[:k]), indexed=True, last=lm)
         t.recent = _Run(own(keys[k:]), own(sums[k:]), own(counts[k:]), last=lr)
         t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
