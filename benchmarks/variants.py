@@ -4,6 +4,7 @@
     python benchmarks/variants.py --stage 0 --rerun-seen     # ... and the range seen again, in this harness
     python benchmarks/variants.py --stage 1 --base authors   # one SPEC 10 setting at a time on the better stage-0 arm
     python benchmarks/variants.py --stage 2 --base authors --combine baseline=behaviour form=potential
+    python benchmarks/variants.py --stage 2 --base authors   # no setting helped: seeds 3-4 for TD3, stage-0 NECSA
     python benchmarks/variants.py --report-only              # report on what has finished
 
 Every stage runs Hopper-v5 and Walker2d-v5 for 100k steps (evaluation every 5000 steps over 10
@@ -20,7 +21,9 @@ Its ``score_range=seen`` arm is the project's earlier sample-efficiency runs (BE
 ``--rerun-seen`` it is run again here (``--set score_range=seen``) so that its records are committed too.
 Stage 1: each of ``baseline=behaviour``, ``baseline=episode``, ``form=potential``, ``backoff=on``,
 ``prior=1`` and ``projection_dim=8`` alone on top of the ``--base`` arm.
-Stage 2: the settings of ``--combine`` together on top of ``--base``.
+Stage 2: the settings of ``--combine`` together on top of ``--base``, then seeds 3-4 for TD3, the
+stage-0 NECSA and the combination (without ``--combine``, when no stage-1 setting helped: seeds
+3-4 for TD3 and the stage-0 NECSA only).
 The report (``report.md``, ``report.json``, PNGs) goes to ``--report``.
 """
 
@@ -40,7 +43,13 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--stage", type=int, choices=[0, 1, 2])
     p.add_argument("--base", choices=sorted(BASES), default="authors", help="the stage-0 arm stages 1-2 build on")
-    p.add_argument("--combine", nargs="+", default=[], metavar="NAME=VALUE", help="stage 2: the settings combined")
+    p.add_argument(
+        "--combine",
+        nargs="+",
+        default=[],
+        metavar="NAME=VALUE",
+        help="stage 2: the stage-1 settings that helped, combined (none: leave it out)",
+    )
     p.add_argument("--settings", nargs="+", default=STAGE1, metavar="NAME=VALUE", help="stage 1: the settings")
     p.add_argument("--steps", type=int, default=100_000)
     p.add_argument("--seeds", default="0-2")
@@ -53,8 +62,6 @@ def main() -> int:
     args = p.parse_args()
     if args.stage is None and not args.report_only:
         p.error("give --stage 0, 1 or 2, or --report-only")
-    if args.stage == 2 and not args.combine:
-        p.error("--stage 2 needs --combine NAME=VALUE ...")
 
     common = ["--env", *TASKS, "--algo", "td3", "--steps", str(args.steps), "--eval-every", str(args.eval_every)]
     common += ["--out", args.out, "--workers", str(args.workers)]
@@ -68,11 +75,15 @@ def main() -> int:
         for setting in args.settings:
             failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", args.seeds, *base, "--set", setting)
     elif args.stage == 2:
-        combined = [a for s in args.combine for a in ("--set", s)]
-        failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", args.seeds, *base, *combined)
         more = "3-4"  # five seeds for TD3, the stage-0 NECSA and the combination
+        combined = [a for s in args.combine for a in ("--set", s)]
+        if combined:
+            failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", args.seeds, *base, *combined)
+        else:
+            print("stage 2 without --combine: no setting helped, so only TD3 and the stage-0 NECSA get seeds 3-4")
         failed |= necsa("sweep", *common, "--necsa", "on", "off", "--seeds", more, *base)
-        failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", more, *base, *combined)
+        if combined:
+            failed |= necsa("sweep", *common, "--necsa", "on", "--seeds", more, *base, *combined)
     budgets = sorted({args.steps // 2, args.steps})
     at = ",".join(f"{b // 1000}k" if b % 1000 == 0 else str(b) for b in budgets)
     failed |= necsa("report", args.out, "--out", args.report, "--at", at)
