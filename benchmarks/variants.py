@@ -20,7 +20,9 @@ Stage 0: NECSA-TD3 with the ``authors`` presets (score range starting at [0, 100
 Its ``score_range=seen`` arm is the project's earlier sample-efficiency runs (BENCHMARKS.md); with
 ``--rerun-seen`` it is run again here (``--set score_range=seen``) so that its records are committed too.
 Stage 1: each of ``baseline=behaviour``, ``baseline=episode``, ``form=potential``, ``backoff=on``,
-``prior=1`` and ``projection_dim=8`` alone on top of the ``--base`` arm.
+``prior=1`` and ``projection_dim=8`` alone on top of the ``--base`` arm (``prior=1``: one pseudo-visit
+at the mean return, so a pattern seen once, as most are, scores halfway between its episode's
+return and the mean; BENCHMARKS.md says why this value).
 Stage 2: the settings of ``--combine`` together on top of ``--base``, then seeds 3-4 for TD3, the
 stage-0 NECSA and the combination (without ``--combine``, when no stage-1 setting helped: seeds
 3-4 for TD3 and the stage-0 NECSA only).
