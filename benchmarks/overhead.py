@@ -10,9 +10,10 @@
 torch thread each, same seed, same steps, the backbone's default random start steps): X beside
 NECSA-X, the process started first alternating from pair to pair. Each pair's ratio of wall times
 (training plus one final evaluation episode) is kept; the median ratio and its range over the
-pairs are reported, with the env steps (DrQ-v2: frames) per second of both. One pair is not enough
-to tell 1.02 from 1.00 on a shared machine: the same pair rerun on another day differed by 7%. The
-pixel backbones (dqn, rainbow, drqv2) support episode revision only; drqv2 runs on ``--device cpu``
+pairs are reported, with the env steps (DrQ-v2: frames) per second and the episodes of both (the
+policies differ, so do their episode lengths: a shorter-lived policy resets more often and pays
+NECSA's per-episode work more often). One pair is not enough to tell 1.02 from 1.00 on a shared
+machine: the same pair rerun on another day differed by 7%. The pixel backbones (dqn, rainbow, drqv2) support episode revision only; drqv2 runs on ``--device cpu``
 and its steps are frames (default 6000: the 4000 seed frames, then 500 updates of batch 256).
 """
 
@@ -58,6 +59,9 @@ def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False):
         s = json.loads((tmp / f"{prefix}-{revision}" / "x" / "summary.json").read_text())
         out[k] = s["wall_seconds"]
         out[f"{k}_steps_per_second"] = steps / s["wall_seconds"]
+        # episodes run: the two policies differ, so do their episode lengths (and the per-episode costs)
+        with open(tmp / f"{prefix}-{revision}" / "x" / "episodes.csv") as f:
+            out[f"{k}_episodes"] = sum(1 for _ in f) - 1
     out["ratio"] = out["necsa"] / out["baseline"]
     out["pair_wall_seconds"] = time.perf_counter() - t0
     out["necsa_started_first"] = necsa_first
@@ -79,6 +83,8 @@ def repeated(env, algo, steps, seed, revision, tmp, repeats: int) -> dict:
         "baseline": statistics.median(p["baseline"] for p in pairs),
         "necsa_steps_per_second": statistics.median(p["necsa_steps_per_second"] for p in pairs),
         "baseline_steps_per_second": statistics.median(p["baseline_steps_per_second"] for p in pairs),
+        "necsa_episodes": statistics.median(p["necsa_episodes"] for p in pairs),
+        "baseline_episodes": statistics.median(p["baseline_episodes"] for p in pairs),
     }
 
 
@@ -120,7 +126,8 @@ def main() -> None:
         print(
             f"revision {mode}: NECSA-{name} {r['necsa']:.1f} s ({r['necsa_steps_per_second']:.1f} {unit}/s), "
             f"{name} {r['baseline']:.1f} s ({r['baseline_steps_per_second']:.1f} {unit}/s) (medians); ratio median "
-            f"{r['ratio_median']:.3f}, range {r['ratio_min']:.3f}-{r['ratio_max']:.3f} over {args.repeats} pairs"
+            f"{r['ratio_median']:.3f}, range {r['ratio_min']:.3f}-{r['ratio_max']:.3f} over {args.repeats} pairs; "
+            f"episodes {r['necsa_episodes']:g} / {r['baseline_episodes']:g}"
         )
     print(f"wrote {args.out}")
 
