@@ -148,12 +148,16 @@ class ReferenceNecsa:
 
 
 def percentile(values, q) -> float:
-    """numpy's default (linear) percentile, written out."""
+    """numpy's default (linear) percentile, written out as numpy computes it, to the last bit: the
+    index (n - 1) * (q / 100), and the interpolation from the nearer end (``b - (b - a) * (1 - t)``
+    when t >= 0.5), so that a grid edge that falls exactly on a value falls the same way."""
     v = sorted(values)
-    pos = (len(v) - 1) * q / 100.0
+    pos = (len(v) - 1) * (q / 100.0)
     lo = math.floor(pos)
     hi = min(lo + 1, len(v) - 1)
-    return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+    t = pos - lo
+    a, b = v[lo], v[hi]
+    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
 
 
 def reference_calibrate(xs, low, high, grid, order, seed, target):

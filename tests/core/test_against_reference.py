@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 import necsa.core.memory as memory_module
 from necsa import Necsa
 from necsa.core import pattern_keys
-from tests.reference import ReferenceAutoNecsa, ReferenceNecsa
+from tests.reference import ReferenceAutoNecsa, ReferenceNecsa, percentile
 
 
 @pytest.fixture(autouse=True)
@@ -310,3 +310,17 @@ def test_auto_abstraction_matches_reference(case):
     np.testing.assert_allclose(cal.choice.high, bounds[1], rtol=1e-9, atol=1e-9)
     assert len(core.memory) == len(ref.inner.memory)
     assert core.memory.n_episodes == len(ref.inner.returns)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.integers(-3, 3), min_size=1, max_size=120),
+    st.lists(st.floats(-2, 2, allow_nan=False), min_size=3, max_size=3),
+    st.sampled_from([1, 99, 50, 25.5]),
+)
+def test_reference_percentile_is_numpys_to_the_bit(cells, weights, q):
+    """The calibration's grid edges come from percentiles; the reference's must equal numpy's bit for
+    bit, or a projected value that lies exactly on an edge (common with discrete data, e.g. 0 between
+    symmetric bounds) falls into another cell in the reference than in the core."""
+    v = [c * w for c in cells for w in weights]  # many ties and symmetric values
+    assert percentile(v, q) == float(np.percentile(np.array(v), q))
