@@ -45,3 +45,33 @@ def test_aggregates_leave_numpys_global_generator_as_they_found_it():
     np.random.seed(123)  # noqa: NPY002
     aggregates({"TD3": scores(0), "NECSA-TD3": scores(1)}, reps=50)
     assert np.random.random() == want  # noqa: NPY002
+
+
+def _run(env: str, seed: int, necsa: bool, returns: list[float], random_return: float):
+    from pathlib import Path
+
+    from necsa.experiments.report.runs import Run
+
+    config = {"env": env, "seed": seed, "necsa": necsa, "algo": "td3"}
+    steps = np.arange(1, len(returns) + 1) * 1000
+    label = "NECSA-TD3" if necsa else "TD3"
+    return Run(Path(f"{env}-{necsa}-{seed}"), config, steps, np.array(returns, float), random_return, True, label)
+
+
+def test_runs_normalisation_leaves_out_a_task_whose_baseline_is_not_above_random():
+    """With ``normalize="runs"`` a baseline that ends below the random return would turn the scale
+    upside down (a worse run scoring higher): that task is left out, saying why, the others stay."""
+    from necsa.experiments.report.statistics import normalized_scores
+
+    runs = []
+    for s in range(2):
+        runs += [_run("Pendulum-v1", s, False, [-900.0, -200.0, -150.0], -1200.0),
+                 _run("Pendulum-v1", s, True, [-900.0, -300.0, -250.0], -1200.0),
+                 _run("Hopper-v5", s, False, [5.0, 4.0, 3.0], 20.0),  # below random: no scale
+                 _run("Hopper-v5", s, True, [5.0, 30.0, 40.0], 20.0)]  # fmt: skip
+    scores, tasks, refs = normalized_scores(runs, "runs")
+    assert tasks == ["Pendulum-v1"]
+    assert "not above the random return" in refs["Hopper-v5"]["skipped"]
+    base = np.mean([-900.0, -200.0, -150.0]) + 1200.0
+    np.testing.assert_allclose(scores["TD3"][:, 0], 1.0)
+    np.testing.assert_allclose(scores["NECSA-TD3"][:, 0], (np.mean([-900.0, -300.0, -250.0]) + 1200.0) / base)

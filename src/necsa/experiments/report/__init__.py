@@ -89,6 +89,9 @@ def write_report(
     for name, a, sc in (("final return", agg, scores), ("mean over the curve", agg_auc, auc_scores)):
         if a:
             md.append(aggregates_markdown(a, sc, f"normalised {name}, {normalize}", tasks))
+    left_out = {e: r["skipped"] for e, r in refs.items() if "skipped" in r}
+    if left_out:
+        md.append("\nLeft out of the aggregates: " + "; ".join(f"{e} ({why})" for e, why in left_out.items()) + ".\n")
     if diag:
         md.append(
             "\n## What NECSA did (episodes after learning starts, length-weighted, mean +- std over seeds)\n\n"

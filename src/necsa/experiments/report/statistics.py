@@ -169,7 +169,8 @@ def normalized_scores(
     over the learning curve). The reference is always the baseline's (or the anchor's) final return.
 
     Each method gets the same number of runs per task (the smallest, seeds in order), as rliable needs.
-    Tasks that cannot be normalised (no reference) are left out; ``refs[task]["skipped"]`` says why.
+    Tasks that cannot be normalised (no reference, or a reference not above the random return, which
+    would turn the scale upside down) are left out; ``refs[task]["skipped"]`` says why.
     """
     if normalize not in ("anchors", "runs"):
         raise ValueError(f"--normalize must be anchors or runs, got {normalize!r}")
@@ -191,8 +192,10 @@ def normalized_scores(
             base = [r.final() for r in runs if r.env == env and not r.config.get("necsa", True)]
             ref = float(np.mean(base)) if base else None
             why = "no baseline (--necsa off) runs"
-        if ref is None or ref == random:
-            refs[env] = {"skipped": why if ref is None else "the reference return equals the random return"}
+        if ref is not None and ref <= random:  # (score - random) / (ref - random) would flip sign
+            ref, why = None, f"the reference return {ref:.4g} is not above the random return {random:.4g}"
+        if ref is None:
+            refs[env] = {"skipped": why}
             continue
         refs[env] = {"random": random, "reference": ref}
         tasks.append(env)
