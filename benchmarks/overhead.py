@@ -13,8 +13,9 @@ NECSA-X, the process started first alternating from pair to pair. Each pair's ra
 pairs are reported, with the env steps (DrQ-v2: frames) per second and the episodes of both (the
 policies differ, so do their episode lengths: a shorter-lived policy resets more often and pays
 NECSA's per-episode work more often). One pair is not enough to tell 1.02 from 1.00 on a shared
-machine: the same pair rerun on another day differed by 7%. The pixel backbones (dqn, rainbow, drqv2) support episode revision only; drqv2 runs on ``--device cpu``
-and its steps are frames (default 6000: the 4000 seed frames, then 500 updates of batch 256).
+machine: the same pair rerun on another day differed by 7%. The pixel backbones (dqn, rainbow,
+drqv2) support episode revision only; drqv2 runs on ``--device cpu`` and its steps are frames
+(default 6000: the 4000 seed frames, then 500 updates of batch 256).
 """
 
 from __future__ import annotations

@@ -1,13 +1,17 @@
-"""The report's aggregates (rliable): reproducible, and a method's figures independent of the others."""
+"""The report's aggregates (rliable): reproducible, a method's figures independent of the others, and
+normalised on a scale that means something."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("rliable")
 
-from necsa.experiments.report.statistics import aggregates  # noqa: E402
+from necsa.experiments.report.runs import Run  # noqa: E402
+from necsa.experiments.report.statistics import aggregates, normalized_scores  # noqa: E402
 
 
 def scores(seed: int, shift: float = 0.0) -> np.ndarray:
@@ -47,11 +51,7 @@ def test_aggregates_leave_numpys_global_generator_as_they_found_it():
     assert np.random.random() == want  # noqa: NPY002
 
 
-def _run(env: str, seed: int, necsa: bool, returns: list[float], random_return: float):
-    from pathlib import Path
-
-    from necsa.experiments.report.runs import Run
-
+def _run(env: str, seed: int, necsa: bool, returns: list[float], random_return: float) -> Run:
     config = {"env": env, "seed": seed, "necsa": necsa, "algo": "td3"}
     steps = np.arange(1, len(returns) + 1) * 1000
     label = "NECSA-TD3" if necsa else "TD3"
@@ -61,8 +61,6 @@ def _run(env: str, seed: int, necsa: bool, returns: list[float], random_return: 
 def test_runs_normalisation_leaves_out_a_task_whose_baseline_is_not_above_random():
     """With ``normalize="runs"`` a baseline that ends below the random return would turn the scale
     upside down (a worse run scoring higher): that task is left out, saying why, the others stay."""
-    from necsa.experiments.report.statistics import normalized_scores
-
     runs = []
     for s in range(2):
         runs += [_run("Pendulum-v1", s, False, [-900.0, -200.0, -150.0], -1200.0),
