@@ -325,8 +325,9 @@ class _Table:
             gone = np.lexsort((keys, counts, last))[:excess]
             n_main = cands[0].shape[0]
             i_m, i_r = cands[0][gone[gone < n_main]], cands[1][gone[gone >= n_main] - n_main]
-            sums = np.concatenate([main.sums[cands[0]], recent.sums[cands[1]]])[gone]
-            cnts, last = counts[gone], last[gone]
+            sums = np.concatenate([main.sums[i_m], recent.sums[i_r]])
+            cnts = np.concatenate([main.counts[i_m], recent.counts[i_r]])
+            last = np.concatenate([main.last[i_m], recent.last[i_r]])
         if n0:
             w = 1.0 / (cnts + n0)
             self.sum_a -= float((sums * w).sum())
@@ -458,19 +459,20 @@ class _Table:
                                  or (n and (last.min() < -1 or last.max() >= _MAX_EPISODES))):  # fmt: skip
             raise ValueError("memory's last-update array does not fit its keys: the file is corrupt")
         t = cls(bounded=last is not None)
-        own = (lambda a: a.copy()) if copy else (lambda a: a)
+        own = own_counts = (lambda a: a.copy()) if copy else (lambda a: a)
         lm, lr = (None, None) if last is None else (last[:k].astype(_LAST), last[k:].astype(_LAST))
-        if last is not None and (last < 0).any():  # tombstones: count 0 in memory (a new array)
-            counts = np.where(last < 0, 0, counts)
-        t.main = _Run(own(keys[:k]), own(sums[:k]), own(counts[:k]), indexed=True, last=lm)
-        t.recent = _Run(own(keys[k:]), own(sums[k:]), own(counts[k:]), last=lr)
+        dead = None if last is None else last < 0
+        t.n_dead = 0 if dead is None else int(dead.sum())
+        if t.n_dead:  # tombstones: count 0 in memory, in a new array (so not copied again)
+            counts, own_counts = np.where(dead, 0, counts), (lambda a: a)
+        t.main = _Run(own(keys[:k]), own(sums[:k]), own_counts(counts[:k]), indexed=True, last=lm)
+        t.recent = _Run(own(keys[k:]), own(sums[k:]), own_counts(counts[k:]), last=lr)
         t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
-        t.n_dead = 0 if last is None else int((last < 0).sum())
         if last is not None:
-            live = last[last >= 0]
+            live = last[~dead]
             t.hist = np.bincount(live, minlength=1024).astype(np.int64)
             t.oldest = int(live.min()) if live.size else 0
-            live_recent = last[k:][last[k:] >= 0]
+            live_recent = last[k:][~dead[k:]]
             t.recent_floor = int(live_recent.min()) if live_recent.size else _NEVER
         return t
 
