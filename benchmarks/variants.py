@@ -26,19 +26,111 @@ return and the mean; BENCHMARKS.md says why this value).
 Stage 2: the settings of ``--combine`` together on top of ``--base``, then seeds 3-4 for TD3, the
 stage-0 NECSA and the combination (without ``--combine``, when no stage-1 setting helped: seeds
 3-4 for TD3 and the stage-0 NECSA only).
-The report (``report.md``, ``report.json``, PNGs) goes to ``--report``.
+The report (``report.md``, ``report.json``, PNGs) goes to ``--report``, with ``stage2_rule.md``:
+the pre-registered rule (BENCHMARKS.md) applied to the finished stage-1 settings, and the
+``--combine`` it gives.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
 
 TASKS = ["Hopper-v5", "Walker2d-v5"]
 STAGE1 = ["baseline=behaviour", "baseline=episode", "form=potential", "backoff=on", "prior=1", "projection_dim=8"]
 BASES = {"authors": [], "seen": ["--set", "score_range=seen"]}
+STAGE0 = "NECSA-TD3"  # the report's label of the stage-0 NECSA (no --set)
+EXCLUSIVE = ("baseline",)  # settings whose values cannot be crossed: the better one goes in
+
+
+def _key(setting: str) -> tuple[str, str]:
+    """``"prior=1"`` and the report's ``"prior=1.0"`` name the same setting."""
+    name, _, value = setting.partition("=")
+    try:
+        value = repr(float(value))
+    except ValueError:
+        pass
+    return name.strip(), value.strip()
+
+
+def stage2_rule(report: dict, settings: list[str] = STAGE1) -> tuple[list[dict], list[str]]:
+    """Apply the rule fixed in BENCHMARKS.md before stage 1 finished to ``necsa report``'s json.
+
+    A setting *helped* when its mean over the curve is above the stage-0 NECSA's on both tasks, or
+    above it on one task by more than the stage-0 arm's std over seeds while within that std on the
+    other. Of settings that cannot be crossed (the values of ``baseline``), the one with the higher
+    aggregate IQM of the mean over the curve goes in. Returns one row per setting (``helped`` is
+    None while the setting has not finished on every task) and the settings to ``--combine``.
+    """
+    auc = {(r["env"], r["method"]): r["auc"] for r in report["table"]}
+    stage0 = {env: a for (env, method), a in auc.items() if method == STAGE0}
+    labels = {}
+    for _, method in auc:
+        if method.startswith(STAGE0 + " (") and method.endswith(")"):
+            labels[_key(method[len(STAGE0) + 2 : -1])] = method
+    iqm = report.get("aggregates_mean_over_curve", {})
+    rows = []
+    for setting in settings:
+        label = labels.get(_key(setting))
+        per_task = {}
+        for env, a0 in sorted(stage0.items()):
+            a = auc.get((env, label)) if label else None
+            if a is None or a["n"] < a0["n"]:
+                per_task = None
+                break
+            diff = a["mean"] - a0["mean"]
+            per_task[env] = {"mean": a["mean"], "stage0": a0["mean"], "std0": a0["std"], "diff": diff}
+        helped = None
+        if per_task:
+            diffs = list(per_task.values())
+            above = all(d["diff"] > 0 for d in diffs)
+            clear = [d["diff"] > d["std0"] for d in diffs]
+            within = [abs(d["diff"]) <= d["std0"] for d in diffs]
+            one_clear = any(c and all(w for j, w in enumerate(within) if j != i) for i, c in enumerate(clear))
+            helped = above or one_clear
+        agg = iqm.get(label, {}).get("iqm") if label else None
+        rows.append({"setting": setting, "label": label, "per_task": per_task, "helped": helped, "iqm_curve": agg})
+    combine = []
+    for row in rows:
+        if not row["helped"]:
+            continue
+        name = _key(row["setting"])[0]
+        if name in EXCLUSIVE:
+            rivals = [r for r in rows if r["helped"] and _key(r["setting"])[0] == name]
+            best = max(rivals, key=lambda r: r["iqm_curve"] if r["iqm_curve"] is not None else float("-inf"))
+            if best is not row:
+                continue
+        combine.append(row["setting"])
+    return rows, combine
+
+
+def _rule_markdown(rows: list[dict], combine: list[str]) -> str:
+    lines = [
+        "# Stage 2: which stage-1 settings helped (the rule fixed in BENCHMARKS.md)",
+        "",
+        "Mean over the curve, the setting against the stage-0 NECSA (mean +- std over seeds).",
+        "",
+        "| setting | per task: setting / stage 0 +- std | helped |",
+        "|---|---|---|",
+    ]
+    for r in rows:
+        if r["per_task"] is None:
+            lines.append(f"| `{r['setting']}` | not finished on every task | |")
+            continue
+        cells = "; ".join(
+            f"{env} {d['mean']:.1f} / {d['stage0']:.1f} +- {d['std0']:.1f}" for env, d in r["per_task"].items()
+        )
+        lines.append(f"| `{r['setting']}` | {cells} | {'yes' if r['helped'] else 'no'} |")
+    waiting = [r["setting"] for r in rows if r["helped"] is None]
+    lines += ["", "Stage 2: `python benchmarks/variants.py --stage 2 --base authors"]
+    lines[-1] += (" --combine " + " ".join(combine) + "`") if combine else "` (no setting helped)"
+    if waiting:
+        lines.append(f"(provisional: {', '.join(waiting)} not finished)")
+    return "\n".join(lines) + "\n"
 
 
 def main() -> int:
@@ -89,6 +181,11 @@ def main() -> int:
     budgets = sorted({args.steps // 2, args.steps})
     at = ",".join(f"{b // 1000}k" if b % 1000 == 0 else str(b) for b in budgets)
     failed |= necsa("report", args.out, "--out", args.report, "--at", at)
+    report = Path(args.report) / "report.json"
+    if report.is_file():
+        text = _rule_markdown(*stage2_rule(json.loads(report.read_text())))
+        (Path(args.report) / "stage2_rule.md").write_text(text)
+        print(text, end="")
     return 1 if failed else 0
 
 
