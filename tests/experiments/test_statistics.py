@@ -73,3 +73,22 @@ def test_runs_normalisation_leaves_out_a_task_whose_baseline_is_not_above_random
     base = np.mean([-900.0, -200.0, -150.0]) + 1200.0
     np.testing.assert_allclose(scores["TD3"][:, 0], 1.0)
     np.testing.assert_allclose(scores["NECSA-TD3"][:, 0], (np.mean([-900.0, -300.0, -250.0]) + 1200.0) / base)
+
+
+def test_each_method_keeps_its_own_seeds():
+    """A 5-seed arm beside a 3-seed arm keeps its 5 seeds (the scores are what they are without the
+    other arm); an arm with fewer runs on one task is cut to that number on every task."""
+    runs = []
+    for s in range(5):
+        for env in ("Hopper-v5", "Walker2d-v5"):
+            runs.append(_run(env, s, False, [10.0 * s, 20.0 * s, 30.0 * s], 0.0))
+    alone, _, _ = normalized_scores(runs)
+    necsa = [_run(env, s, True, [5.0, 6.0, 7.0 + s], 0.0) for s in range(3) for env in ("Hopper-v5", "Walker2d-v5")]
+    necsa = [r for r in necsa if not (r.env == "Walker2d-v5" and r.seed == 2)]  # 3 Hopper, 2 Walker2d runs
+    scores, tasks, _ = normalized_scores(runs + necsa)
+    assert tasks == ["Hopper-v5", "Walker2d-v5"]
+    assert scores["TD3"].shape == (5, 2)
+    np.testing.assert_array_equal(scores["TD3"], alone["TD3"])
+    assert scores["NECSA-TD3"].shape == (2, 2)  # seeds 0 and 1, in order
+    # final returns 6 and 6 1/3 (seeds 0 and 1) on the scale where TD3 seed 1's final return is 20
+    np.testing.assert_allclose(scores["NECSA-TD3"][:, 0] / scores["TD3"][1, 0], [6.0 / 20.0, (6.0 + 1 / 3) / 20.0])

@@ -168,7 +168,9 @@ def normalized_scores(
     ``score``: ``final`` (the final return, mean of the last 3 evaluations) or ``auc`` (the mean
     over the learning curve). The reference is always the baseline's (or the anchor's) final return.
 
-    Each method gets the same number of runs per task (the smallest, seeds in order), as rliable needs.
+    Each method's matrix has the same number of runs on every task (its smallest, seeds in order),
+    as rliable needs; methods may differ in it (a 5-seed arm keeps its 5 seeds beside 3-seed arms, and
+    its figures do not change when other methods join the report).
     Tasks that cannot be normalised (no reference, or a reference not above the random return, which
     would turn the scale upside down) are left out; ``refs[task]["skipped"]`` says why.
     """
@@ -201,9 +203,9 @@ def normalized_scores(
         tasks.append(env)
     if not tasks:
         return {}, [], refs
-    n = min(len(groups[(e, m)]) for e in tasks for m in methods)
     scores = {}
     for m in methods:
+        n = min(len(groups[(e, m)]) for e in tasks)
         cols = []
         for e in tasks:
             g = np.array([SCORES[score](r) for r in groups[(e, m)][:n]])
