@@ -90,7 +90,8 @@ def test_local_sweep_then_report(tmp_path):
     assert report["visit_density"][0]["order"] == 3 and report["visit_density"][0]["patterns"] > 0
     for name in report["figures"]:
         assert (tmp_path / "report" / name).stat().st_size > 1000
-    assert {"curves_InvertedPendulum-v5.png", "aggregates.png", "performance_profile.png"} <= set(report["figures"])
+    want = {"curves_InvertedPendulum-v5.png", "aggregates.png", "aggregates_mean_over_curve.png"}
+    assert want | {"performance_profile.png"} <= set(report["figures"])
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| InvertedPendulum-v5 | TD3 | 2 |" in md
 

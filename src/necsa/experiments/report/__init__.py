@@ -64,6 +64,16 @@ def write_report(
         figures += plot_aggregates(scores, agg, out, reps=reps)
     auc_scores, _, _ = normalized_scores(runs, normalize, score="auc")
     agg_auc = aggregates(auc_scores, reps=reps) if auc_scores else {}
+    if auc_scores:
+        figures += plot_aggregates(
+            auc_scores,
+            agg_auc,
+            out,
+            reps=reps,
+            what="mean over the curve",
+            name="aggregates_mean_over_curve",
+            profile=False,
+        )
     diag = diagnostics_table(runs)
     abl = ablations(runs)
     figures += plot_ablations(abl, runs, out)

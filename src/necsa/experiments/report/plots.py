@@ -51,26 +51,53 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
     return paths
 
 
-def plot_aggregates(scores: dict[str, np.ndarray], agg: dict, out: Path, reps: int = 2000) -> list[Path]:
-    """Interval estimates of IQM and mean, and the performance profile with its bands."""
+def plot_aggregates(
+    scores: dict[str, np.ndarray],
+    agg: dict,
+    out: Path,
+    reps: int = 2000,
+    what: str = "final return",
+    name: str = "aggregates",
+    profile: bool = True,
+) -> list[Path]:
+    """Interval estimates of IQM, mean and P(NECSA-X > X) in ``{name}.png``; with ``profile`` the
+    performance profile with its bands in ``performance_profile.png``.
+
+    ``what`` names the normalised score in the titles (the final return, the mean over the curve).
+    """
     from rliable import library as rly
     from rliable import plot_utils
 
     plt = _plt()
     methods = sorted(scores)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 0.6 * len(methods) + 1.5))
-    for ax, name in zip(axes, ("iqm", "mean"), strict=True):
+    pairs = agg.get("probability_of_improvement", {})
+    panels = ["iqm", "mean"] + (["p"] if pairs else [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 0.6 * len(methods) + 1.8))
+    for ax, panel in zip(axes, panels, strict=True):
         for i, m in enumerate(methods):
-            lo, hi = agg[m][f"{name}_ci"]
+            if panel == "p":
+                v = next((pairs[k] for k in pairs if k.startswith(m + " > ")), None)
+                if v is None:
+                    continue
+                (lo, hi), point = v["ci"], v["p"]
+            else:
+                (lo, hi), point = agg[m][f"{panel}_ci"], agg[m][panel]
             ax.plot([lo, hi], [i, i], linewidth=6, alpha=0.6)
-            ax.plot([agg[m][name]], [i], "k|", markersize=14)
-        ax.set_yticks(range(len(methods)), methods if name == "iqm" else [""] * len(methods))
-        ax.set_title(f"{name.upper()} of normalised final return (95% CI)")
+            ax.plot([point], [i], "k|", markersize=14)
+        ax.set_yticks(range(len(methods)), methods if panel == "iqm" else [""] * len(methods))
+        if panel == "p":
+            ax.axvline(0.5, color="grey", linestyle="--", linewidth=1)
+            ax.set_xlim(0.0, 1.0)
+            ax.set_title("P(NECSA-X > X) (95% CI)", fontsize=10)
+        else:
+            ax.set_title(f"{panel.upper()} of normalised {what} (95% CI)", fontsize=10)
         ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    p1 = out / "aggregates.png"
+    p1 = out / f"{name}.png"
     fig.savefig(p1, dpi=100)
     plt.close(fig)
+    if not profile:
+        return [p1]
 
     top = max(1.0, max(float(s.max()) for s in scores.values()))
     taus = np.linspace(min(0.0, min(float(s.min()) for s in scores.values())), top * 1.05, 81)
