@@ -44,6 +44,7 @@ TASKS = ["Hopper-v5", "Walker2d-v5"]
 STAGE1 = ["baseline=behaviour", "baseline=episode", "form=potential", "backoff=on", "prior=1", "projection_dim=8"]
 BASES = {"authors": [], "seen": ["--set", "score_range=seen"]}
 STAGE0 = "NECSA-TD3"  # the report's label of the stage-0 NECSA (no --set)
+STAGE1_SEEDS = (0, 1, 2)  # the rule compares on these, also once stage 2 gives some arms seeds 3-4
 EXCLUSIVE = ("baseline",)  # settings whose values cannot be crossed: the better one goes in
 
 
@@ -57,8 +58,23 @@ def _key(setting: str) -> tuple[str, str]:
     return name.strip(), value.strip()
 
 
+def stage1_table(runs: list, seeds: tuple[int, ...] = STAGE1_SEEDS) -> list[dict]:
+    """Per task and method (the report's labels) the mean over the curve of the runs of ``seeds``,
+    as in ``necsa report``'s table (``report.json``), which holds every seed."""
+    from necsa.experiments.report.runs import by_method
+    from necsa.experiments.report.statistics import stat
+
+    return [
+        {"env": env, "method": method, "auc": stat([float(r.returns.mean()) for r in group if r.seed in seeds])}
+        for (env, method), group in by_method(runs).items()
+    ]
+
+
 def stage2_rule(report: dict, settings: list[str] = STAGE1) -> tuple[list[dict], list[str]]:
-    """Apply the rule fixed in BENCHMARKS.md before stage 1 finished to ``necsa report``'s json.
+    """Apply the rule fixed in BENCHMARKS.md before stage 1 finished.
+
+    ``report``: ``table`` as :func:`stage1_table` gives it (seeds 0-2) and
+    ``aggregates_mean_over_curve`` from ``necsa report``'s json.
 
     A setting *helped* when its mean over the curve is above the stage-0 NECSA's on both tasks, or
     above it on one task by more than the stage-0 arm's std over seeds while within that std on the
@@ -79,7 +95,7 @@ def stage2_rule(report: dict, settings: list[str] = STAGE1) -> tuple[list[dict],
         per_task = {}
         for env, a0 in sorted(stage0.items()):
             a = auc.get((env, label)) if label else None
-            if a is None or a["n"] < a0["n"]:
+            if a is None or a["n"] < a0["n"]:  # the setting lacks seeds the stage-0 arm has
                 per_task = None
                 break
             diff = a["mean"] - a0["mean"]
@@ -183,7 +199,11 @@ def main() -> int:
     failed |= necsa("report", args.out, "--out", args.report, "--at", at)
     report = Path(args.report) / "report.json"
     if report.is_file():
-        text = _rule_markdown(*stage2_rule(json.loads(report.read_text())))
+        from necsa.experiments.report.runs import load_runs
+
+        iqm = json.loads(report.read_text()).get("aggregates_mean_over_curve", {})
+        table = stage1_table(load_runs(args.out))
+        text = _rule_markdown(*stage2_rule({"table": table, "aggregates_mean_over_curve": iqm}))
         (Path(args.report) / "stage2_rule.md").write_text(text)
         print(text, end="")
     return 1 if failed else 0

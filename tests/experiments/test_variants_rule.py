@@ -6,6 +6,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
+
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
@@ -75,3 +77,25 @@ def test_rule_takes_one_baseline_by_iqm_and_waits_for_every_seed():
     assert [r["helped"] for r in rows] == [True, None]
     assert combine == ["baseline=behaviour"]
     assert "no setting helped" in v._rule_markdown(*v.stage2_rule(_report({"NECSA-TD3": (1.0, 1.0)}), ["prior=1"]))
+
+
+def test_rule_compares_on_stage_one_seeds_once_stage_two_adds_seeds():
+    """Stage 2 gives the stage-0 arm seeds 3-4; the rule still compares seeds 0-2 with seeds 0-2."""
+    from necsa.experiments.report.runs import Run
+
+    v = _variants()
+
+    def run(env: str, seed: int, label: str, auc: float) -> Run:
+        config = {"env": env, "seed": seed, "necsa": True, "algo": "td3"}
+        return Run(Path(f"{env}-{label}-{seed}"), config, np.array([1000, 2000]), np.full(2, auc), 0.0, True, label)
+
+    runs = []
+    for env in ("Hopper-v5", "Walker2d-v5"):
+        runs += [run(env, s, "NECSA-TD3", 100.0 + s) for s in range(3)]  # seeds 0-2: mean 101, std 1
+        runs += [run(env, s, "NECSA-TD3", 1000.0) for s in (3, 4)]  # seeds 3-4 of stage 2
+        runs += [run(env, s, "NECSA-TD3 (prior=1.0)", 101.5) for s in range(3)]
+    table = v.stage1_table(runs)
+    stage0 = next(r["auc"] for r in table if r["method"] == "NECSA-TD3")
+    assert stage0["n"] == 3 and stage0["mean"] == 101.0
+    rows, combine = v.stage2_rule({"table": table}, ["prior=1"])
+    assert rows[0]["helped"] is True and combine == ["prior=1"]  # above on both, on seeds 0-2
