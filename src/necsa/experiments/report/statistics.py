@@ -170,7 +170,7 @@ def normalized_scores(
 
     Each method's matrix has the same number of runs on every task (its smallest, seeds in order),
     as rliable needs; methods may differ in it (a 5-seed arm keeps its 5 seeds beside 3-seed arms, and
-    its figures do not change when other methods join the report).
+    its figures do not change when other methods with the same tasks join the report).
     Tasks that cannot be normalised (no reference, or a reference not above the random return, which
     would turn the scale upside down) are left out; ``refs[task]["skipped"]`` says why.
     """
