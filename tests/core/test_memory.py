@@ -114,3 +114,13 @@ def test_eviction_queue_is_in_eviction_order(max_count):
     live = np.flatnonzero(last >= 0)
     expected = live[np.lexsort((keys[live], counts[live], last[live]))]
     np.testing.assert_array_equal(t.queue, expected)
+
+
+def test_visit_histogram_counts_patterns_by_visits():
+    m = EpisodicMemory()
+    m.add_episode(np.array([1, 1, 1, 2, 3, 3], dtype=np.uint64), 5.0)  # key 1: 3 visits, 2: 1, 3: 2
+    m.add_episode(np.array([4] * 12 + [2], dtype=np.uint64), 1.0)  # key 4: 12 visits, 2: now 2
+    assert m.visit_histogram(max_count=4).tolist() == [0, 2, 1, 1]  # the last bin: 4 or more
+    assert m.visit_histogram().sum() == len(m) == 4
+    with pytest.raises(ValueError, match="max_count"):
+        m.visit_histogram(max_count=0)

@@ -87,7 +87,20 @@ def test_local_sweep_then_report(tmp_path):
     assert cells["NECSA-TD3"]["max"]["mean"] == pytest.approx(curves.mean(axis=0).max())
     assert report["aggregates"]["NECSA-TD3"]["runs_per_task"] == 2
     assert "NECSA-TD3 > TD3" in report["aggregates"]["probability_of_improvement"]
-    assert report["visit_density"][0]["order"] == 3 and report["visit_density"][0]["patterns"] > 0
+    (density,) = report["visit_density"]
+    assert density["method"] == "NECSA-TD3" and density["order"] == 3 and density["runs"] == 2
+    from necsa import Necsa
+
+    runs = [out / f"InvertedPendulum-v5-necsa-td3-{s}" for s in (0, 1)]
+    hists = [Necsa.load(r / "necsa_memory.npz").memory.visit_histogram() for r in runs]
+    for r, h in zip(runs, hists):  # the summary records the memory's visit density
+        assert json.loads((r / "summary.json").read_text())["visits"] == h.tolist()
+    assert density["histogram"] == np.mean(hists, axis=0).tolist()
+    assert density["patterns"] == pytest.approx(np.mean([len(Necsa.load(r / "necsa_memory.npz").memory) for r in runs]))
+    for r in runs:  # committed records keep no memory: the report rebuilds the density from the summaries
+        (r / "necsa_memory.npz").unlink()
+    again = write_report(out, tmp_path / "report2", at=[400], reps=200)
+    assert again["visit_density"] == report["visit_density"]
     for name in report["figures"]:
         assert (tmp_path / "report" / name).stat().st_size > 1000
     want = {"curves_InvertedPendulum-v5.png", "aggregates.png", "aggregates_mean_over_curve.png"}
@@ -114,7 +127,8 @@ def test_sweep_ablation_report_and_failed_run(tmp_path, capsys):
     report = write_report(out, tmp_path / "rep", reps=100)
     assert [a["setting"] for a in report["ablations"]] == ["order"]
     assert [p["value"] for p in report["ablations"][0]["points"]] == [1, 2]
-    assert sorted(d["order"] for d in report["visit_density"]) == [1, 2]
+    density = {d["method"]: d["order"] for d in report["visit_density"]}  # one row per method, not pooled
+    assert density == {"NECSA-TD3 (order=1)": 1, "NECSA-TD3 (order=2)": 2}
     assert sorted(c["method"] for c in report["table"]) == ["NECSA-TD3 (order=1)", "NECSA-TD3 (order=2)"]
 
 

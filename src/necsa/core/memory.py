@@ -706,6 +706,13 @@ class EpisodicMemory:
         c = np.concatenate([t.main.counts, t.recent.counts])
         return c[np.concatenate([t.main.last, t.recent.last]) >= 0] if t.bounded else c
 
+    def visit_histogram(self, max_count: int = 10, table: int = -1) -> np.ndarray:
+        """How many stored patterns were seen 1, 2, ..., ``max_count`` or more times (index i: i + 1 times)."""
+        if max_count < 1:
+            raise ValueError(f"max_count must be >= 1, got {max_count}")
+        counts = self.counts(table)
+        return np.bincount(np.minimum(counts, max_count), minlength=max_count + 1)[1:]
+
     @property
     def nbytes(self) -> int:
         """Bytes held by the memory's arrays."""

@@ -324,6 +324,8 @@ class Run:
             "patterns": len(self.core.memory) if self.core else 0,
             "resumed_at": self.state["resumed_at"],
         }
+        if self.core is not None:  # the visit density of the longest patterns, so reports need no memory file
+            summary["visits"] = self.core.memory.visit_histogram().tolist()
         if self.unit != "step":
             summary["unit"] = self.unit
         atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))

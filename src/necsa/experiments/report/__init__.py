@@ -111,10 +111,14 @@ def write_report(
             md.append(f"| {d['env']} | {d['method']} | " + " | ".join(pm(d[k], 3) for k in DIAGNOSTICS) + " |\n")
     if density:
         md.append(
-            "\n## Pattern visit density\n\n| task | order | runs | patterns | visited once |\n|---|---|---|---|---|\n"
+            "\n## Pattern visit density (patterns of the longest order at the end, mean over runs)\n\n"
+            "| task | method | order | runs | patterns | visited once |\n|---|---|---|---|---|---|\n"
         )
         for d in density:
-            md.append(f"| {d['env']} | {d['order']} | {d['runs']} | {d['patterns']:.0f} | {d['visited_once']:.0f} |\n")
+            md.append(
+                f"| {d['env']} | {d['method']} | {d['order']} | {d['runs']} | {d['patterns']:.0f} "
+                f"| {d['visited_once']:.0f} |\n"
+            )
     md.append("\n" + "\n".join(f"![{p.stem}]({p.name})" for p in figures) + "\n")
     atomic_write(out / "report.md", "".join(md))
     return report

@@ -154,7 +154,7 @@ def plot_density(density: list[dict[str, Any]], out: Path) -> list[Path]:
         for i, d in enumerate(rows):
             h = np.asarray(d["histogram"])
             x = np.arange(1, h.size + 1) + (i - (len(rows) - 1) / 2) * width
-            ax.bar(x, h, width=width, label=f"order {d['order']} ({d['patterns']:.0f} patterns)")
+            ax.bar(x, h, width=width, label=f"{d['method']}, order {d['order']} ({d['patterns']:.0f} patterns)")
         n = len(rows[0]["histogram"])
         ax.set_xticks(range(1, n + 1), [str(i) for i in range(1, n)] + [f">={n}"])
         ax.set_yscale("log")

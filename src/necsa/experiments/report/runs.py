@@ -61,6 +61,7 @@ class Run:
     label: str = ""
     diagnostics: dict[str, float] = field(default_factory=dict)  # what NECSA did once learning started
     unit: str = "step"  # what the curve counts: env steps, or frames (DrQ-v2)
+    visits: list[float] | None = None  # patterns seen 1, 2, ..., >= 10 times at the end (summary.json)
 
     @property
     def env(self) -> str:
@@ -192,6 +193,7 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
         if not rows:
             continue
         config = _recorded_config(d)
+        visits = _recorded_visits(d / "summary.json") if finished else None
         unit = "frame" if "frame" in rows[0] else "step"
         random_return = math.nan
         diagnostics: dict[str, float] = {}
@@ -212,12 +214,23 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
                 finished=finished,
                 diagnostics=diagnostics,
                 unit=unit,
+                visits=visits,
             )
         )
     if not runs:
         raise ValueError(f"no finished runs under {root} (a run directory holds config.json, eval.csv, summary.json)")
     method_labels(runs)
     return runs
+
+
+def _recorded_visits(path: Path) -> list[float] | None:
+    """The visit histogram a run recorded in its summary; None when absent or not a list of counts."""
+    try:
+        v = json.loads(path.read_text()).get("visits")
+    except (OSError, ValueError, AttributeError):
+        return None  # unreadable: the report falls back to the saved memory
+    ok = isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) and x >= 0 for x in v)
+    return [float(x) for x in v] if ok and v else None
 
 
 def fmt_value(v: Any) -> str:

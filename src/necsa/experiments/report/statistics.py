@@ -309,23 +309,36 @@ def ablations(runs: list[Run]) -> list[dict[str, Any]]:
 
 
 def visit_density(runs: list[Run], max_count: int = 10) -> list[dict[str, Any]]:
-    """From the saved memories: how many patterns were visited 1, 2, ..., >= max_count times, per task and order."""
+    """How many patterns of the longest order were seen 1, 2, ..., >= ``max_count`` times, per task and method.
+
+    From each run's ``summary.json`` (``visits``, written since runs record it), else from its saved
+    memory; runs with neither are left out (``runs`` says how many of the method's runs were used).
+    """
     from necsa import Necsa
 
-    acc: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
-    for r in runs:
-        path = r.path / "necsa_memory.npz"
-        if r.config.get("necsa", True) and path.exists():
-            counts = Necsa.load(path).memory.counts()
-            hist = np.bincount(np.minimum(counts, max_count), minlength=max_count + 1)[1:]
-            acc[(r.env, int(r.config.get("order", 3)))].append(hist)
+    acc: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
+    order: dict[tuple[str, str], int] = {}
+    for (env, method), group in by_method(runs).items():
+        for r in group:
+            if not r.config.get("necsa", True):
+                continue
+            path = r.path / "necsa_memory.npz"
+            if r.visits is not None and len(r.visits) == max_count:
+                hist = np.asarray(r.visits, dtype=float)
+            elif path.exists():
+                hist = Necsa.load(path).memory.visit_histogram(max_count).astype(float)
+            else:
+                continue
+            acc[(env, method)].append(hist)
+            order[(env, method)] = int(r.config.get("order", 3))
     out = []
-    for (env, order), hists in sorted(acc.items()):
+    for (env, method), hists in sorted(acc.items()):
         h = np.mean(hists, axis=0)
         out.append(
             {
                 "env": env,
-                "order": order,
+                "method": method,
+                "order": order[(env, method)],
                 "runs": len(hists),
                 "patterns": float(h.sum()),
                 "visited_once": float(h[0]),
