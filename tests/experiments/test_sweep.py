@@ -93,7 +93,7 @@ def test_local_sweep_then_report(tmp_path):
 
     runs = [out / f"InvertedPendulum-v5-necsa-td3-{s}" for s in (0, 1)]
     hists = [Necsa.load(r / "necsa_memory.npz").memory.visit_histogram() for r in runs]
-    for r, h in zip(runs, hists):  # the summary records the memory's visit density
+    for r, h in zip(runs, hists, strict=True):  # the summary records the memory's visit density
         assert json.loads((r / "summary.json").read_text())["visits"] == h.tolist()
     assert density["histogram"] == np.mean(hists, axis=0).tolist()
     assert density["patterns"] == pytest.approx(np.mean([len(Necsa.load(r / "necsa_memory.npz").memory) for r in runs]))

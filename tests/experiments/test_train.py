@@ -45,6 +45,7 @@ def test_necsa_run_revises_and_logs(tmp_path):
     assert core.memory.n_episodes == len(eps)
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["necsa_core"]["grid"] == 10 and cfg["versions"]["stable_baselines3"]
+    assert cfg["versions"]["mujoco"] and cfg["versions"]["cpu"]  # what a seed reproduces a run on
     assert (run / "tb").is_dir()
 
 
@@ -173,6 +174,7 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
         assert np.array_equal(a.memory.state().sums, b.memory.state().sums)
     summary = json.loads((killed / "summary.json").read_text())
     assert summary["resumed_at"] and summary["resumed_at"][0] % 500 == 0
+    assert len(summary["resumed_on"]) == len(summary["resumed_at"]) and all(summary["resumed_on"])
     assert main(["train", "--resume", str(killed)]) == 2  # finished: nothing to resume
 
 

@@ -162,12 +162,25 @@ def _versions() -> dict[str, str]:
 
     out = {"necsa": __version__, "python": platform.python_version(), "numpy": np.__version__}
     out.update(torch=torch.__version__, gymnasium=gymnasium.__version__)
-    for name in ("stable_baselines3", "tianshou", "dm_control"):
+    for name in ("stable_baselines3", "tianshou", "dm_control", "mujoco", "ale_py"):
         try:
             out[name] = __import__(name).__version__
         except (ImportError, AttributeError):
             pass
+    out["cpu"] = _cpu_model()  # floating point differs between CPUs: a seed reproduces a run on the same kind
     return out
+
+
+def _cpu_model() -> str:
+    """The processor's model name (Linux: /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 class Run:
@@ -293,6 +306,7 @@ class Run:
                 extra = json.loads((checkpoint / "state.json").read_text())["run"]
             self.state.update(extra)
             self.state["resumed_at"] = [*self.state["resumed_at"], self.backbone.step]
+            self.state["resumed_on"] = [*self.state.get("resumed_on", []), _cpu_model()]  # the CPU of each resume
             truncate_csv(run_dir / "eval.csv", self.state.pop("eval_rows"))
             truncate_csv(run_dir / "episodes.csv", self.state.pop("episode_rows"))
         self._logs = (
@@ -323,6 +337,7 @@ class Run:
             "final_eval_mean": self.state["last_eval"],
             "patterns": len(self.core.memory) if self.core else 0,
             "resumed_at": self.state["resumed_at"],
+            "resumed_on": self.state.get("resumed_on", []),
         }
         if self.core is not None:  # the visit density of the longest patterns, so reports need no memory file
             summary["visits"] = self.core.memory.visit_histogram().tolist()
