@@ -73,6 +73,7 @@ def plot_aggregates(
     pairs = agg.get("probability_of_improvement", {})
     panels = ["iqm", "mean"] + (["p"] if pairs else [])
     fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 0.6 * len(methods) + 1.8))
+    cmap = plt.get_cmap("tab10")
     for ax, panel in zip(axes, panels, strict=True):
         for i, m in enumerate(methods):
             if panel == "p":
@@ -82,15 +83,15 @@ def plot_aggregates(
                 (lo, hi), point = v["ci"], v["p"]
             else:
                 (lo, hi), point = agg[m][f"{panel}_ci"], agg[m][panel]
-            ax.plot([lo, hi], [i, i], linewidth=6, alpha=0.6)
+            ax.plot([lo, hi], [i, i], linewidth=6, alpha=0.6, color=cmap(i % 10))  # one colour per method
             ax.plot([point], [i], "k|", markersize=14)
         ax.set_yticks(range(len(methods)), methods if panel == "iqm" else [""] * len(methods))
         if panel == "p":
             ax.axvline(0.5, color="grey", linestyle="--", linewidth=1)
             ax.set_xlim(0.0, 1.0)
-            ax.set_title("P(NECSA-X > X) (95% CI)", fontsize=10)
+            ax.set_title("P(NECSA-X > X)\n(95% CI)", fontsize=10)
         else:
-            ax.set_title(f"{panel.upper()} of normalised {what} (95% CI)", fontsize=10)
+            ax.set_title(f"{panel.upper()} of the normalised\n{what} (95% CI)", fontsize=10)
         ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     p1 = out / f"{name}.png"
