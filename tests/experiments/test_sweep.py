@@ -92,11 +92,12 @@ def test_local_sweep_then_report(tmp_path):
     from necsa import Necsa
 
     runs = [out / f"InvertedPendulum-v5-necsa-td3-{s}" for s in (0, 1)]
-    hists = [Necsa.load(r / "necsa_memory.npz").memory.visit_histogram() for r in runs]
+    memories = [Necsa.load(r / "necsa_memory.npz").memory for r in runs]
+    hists = [m.visit_histogram() for m in memories]
     for r, h in zip(runs, hists, strict=True):  # the summary records the memory's visit density
         assert json.loads((r / "summary.json").read_text())["visits"] == h.tolist()
     assert density["histogram"] == np.mean(hists, axis=0).tolist()
-    assert density["patterns"] == pytest.approx(np.mean([len(Necsa.load(r / "necsa_memory.npz").memory) for r in runs]))
+    assert density["patterns"] == pytest.approx(np.mean([len(m) for m in memories]))
     for r in runs:  # committed records keep no memory: the report rebuilds the density from the summaries
         (r / "necsa_memory.npz").unlink()
     again = write_report(out, tmp_path / "report2", at=[400], reps=200)

@@ -316,29 +316,25 @@ def visit_density(runs: list[Run], max_count: int = 10) -> list[dict[str, Any]]:
     """
     from necsa import Necsa
 
-    acc: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
-    order: dict[tuple[str, str], int] = {}
+    out = []
     for (env, method), group in by_method(runs).items():
+        hists = []
         for r in group:
             if not r.config.get("necsa", True):
                 continue
             path = r.path / "necsa_memory.npz"
             if r.visits is not None and len(r.visits) == max_count:
-                hist = np.asarray(r.visits, dtype=float)
+                hists.append(np.asarray(r.visits, dtype=float))
             elif path.exists():
-                hist = Necsa.load(path).memory.visit_histogram(max_count).astype(float)
-            else:
-                continue
-            acc[(env, method)].append(hist)
-            order[(env, method)] = int(r.config.get("order", 3))
-    out = []
-    for (env, method), hists in sorted(acc.items()):
+                hists.append(Necsa.load(path).memory.visit_histogram(max_count).astype(float))
+        if not hists:
+            continue
         h = np.mean(hists, axis=0)
         out.append(
             {
                 "env": env,
                 "method": method,
-                "order": order[(env, method)],
+                "order": int(group[0].config.get("order", 3)),  # one method, one order
                 "runs": len(hists),
                 "patterns": float(h.sum()),
                 "visited_once": float(h[0]),
