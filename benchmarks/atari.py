@@ -82,8 +82,9 @@ def main() -> int:
         for seed in parse_seeds(args.seeds):
             failed |= necsa("sweep", "--env", *envs, "--algo", "rainbow", "--necsa", "on",
                             *([] if args.necsa_only else ["off"]), "--seeds", str(seed), "--steps", str(args.steps),
-                            "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every),
-                            "--device", args.device, "--out", args.out, "--workers", str(args.workers), *sets)  # fmt: skip
+                            "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
+                            "--checkpoint-every", str(args.checkpoint_every), "--device", args.device,
+                            "--out", args.out, "--workers", str(args.workers), *sets)  # fmt: skip
     if not args.runs_only:
         failed |= necsa("report", args.out, "--out", args.report, "--normalize", "runs")
         write_atari_figures(Path(args.out), Path(args.report))

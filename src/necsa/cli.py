@@ -32,6 +32,12 @@ def _demo_episode(rng: np.random.Generator, length: int, skill: float) -> tuple[
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """NECSA's core on a toy point-mass task: how memory, hits and reward deltas evolve."""
+    for name, lo, hi in (("episodes", 1, 10**7), ("length", 1, 10**6)):
+        v = getattr(args, name)
+        if not lo <= v <= hi:
+            raise ValueError(f"--{name} must be in [{lo}, {hi}], got {v}")
+    if not 0 <= args.seed < 2**63:
+        raise ValueError(f"--seed must be in [0, 2^63), got {args.seed}")
     rng = np.random.default_rng(args.seed)
     core = Necsa(
         low=[-1.5, -1.5, -0.2, -0.2],
@@ -110,7 +116,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             values[name] = v
     if "env" not in values:
         raise ValueError("give --env (for example --env Hopper-v5) or env = ... in the config file")
-    if "hidden_sizes" in values:
+    if isinstance(values.get("hidden_sizes"), list):  # (any other value is named by TrainConfig's check)
         values["hidden_sizes"] = tuple(values["hidden_sizes"])
     run_dir = train(TrainConfig(**values))
     print(f"run written to {run_dir}")
@@ -127,43 +133,33 @@ def _on_off(v) -> bool:
     raise ValueError(f"--necsa takes on and/or off, got {v!r}")
 
 
-SWEEP_FIXED = ("steps", "eval_every", "eval_episodes", "learning_starts", "checkpoint_every", "device")
-
-
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a grid of training runs (tasks x methods x seeds x settings) locally or on Ray."""
-    import tomllib
+    from necsa.experiments.sweep import SWEEP_FIXED, expand, load_sweep_file, parse_seeds, parse_setting, run_sweep
 
-    from necsa.experiments.sweep import expand, parse_seeds, parse_setting, run_sweep
-
-    spec: dict = {}
-    if args.file:
-        with open(args.file, "rb") as f:
-            spec = tomllib.load(f)
-        known = {"env", "algo", "necsa", "seeds", "out", "workers", "ray", "set", "fixed", *SWEEP_FIXED}
-        unknown = sorted(set(spec) - known)
-        if unknown:
-            raise ValueError(f"{args.file}: unknown keys {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    spec: dict = load_sweep_file(args.file) if args.file else {}
     envs = args.env or spec.get("env")
     out = args.out or spec.get("out")
     if not envs or not out:
         raise ValueError("give --env (one or more tasks) and --out (the sweep's directory), or a --file with them")
-    envs = [envs] if isinstance(envs, str) else envs
-    grid = {k: v if isinstance(v, list) else [v] for k, v in spec.get("set", {}).items()}
+    grid = dict(spec.get("set", {}))
+    given: set[str] = set()
     for item in args.set or []:
         name, values = parse_setting(item)
+        if name in given:
+            raise ValueError(f"--set {name} is given twice: give its values once, comma-separated (--set {name}=A,B)")
+        given.add(name)
         grid[name] = values
     fixed = dict(spec.get("fixed", {}))
-    fixed.update({k: spec[k] for k in SWEEP_FIXED if k in spec})
     fixed.update({k: getattr(args, k) for k in SWEEP_FIXED if getattr(args, k) is not None})
     algos = args.algo or spec.get("algo", ["td3"])
     necsa = [_on_off(v) for v in (args.necsa or spec.get("necsa", ["on", "off"]))]
     configs = expand(
         out,
         envs,
-        algos=[algos] if isinstance(algos, str) else algos,
+        algos=algos,
         necsa=necsa,
-        seeds=parse_seeds(args.seeds or spec.get("seeds", "0")),
+        seeds=parse_seeds(args.seeds) if args.seeds else spec.get("seeds", [0]),
         grid=grid,
         **fixed,
     )
@@ -184,6 +180,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Tables, learning curves, aggregate statistics and ablation plots from run directories."""
     from necsa.experiments.report import parse_budgets, write_report
 
+    if not 1 <= args.reps <= 10**6:
+        raise ValueError(f"--reps must be in [1, 1000000] (bootstrap resamples), got {args.reps}")
     report = write_report(
         args.runs,
         args.out,
@@ -338,9 +336,17 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:  # bad input, a missing or unreadable file: one line, no traceback
         print(f"necsa: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    except OverflowError as e:  # a number beyond float range that no check caught: still bad input
+        print(f"necsa: error: a number is beyond float range ({e}): scale it down", file=sys.stderr)
+        return 2
     except MemoryError:
         print("necsa: error: not enough memory for these settings (lower --buffer-size?)", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        what = {"train": "the run can be continued with necsa train --resume RUN_DIR",
+                "sweep": "running the same sweep again continues it"}.get(args.command, "")  # fmt: skip
+        print(f"necsa: interrupted{'; ' + what if what else ''}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

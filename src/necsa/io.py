@@ -1,12 +1,26 @@
 """Writing files so that a crash never leaves a half-written one (numpy only, used by every layer).
 
-:func:`atomic_write` writes to a temporary file in the same directory, flushes it to disk, then
-renames it over the target: a reader sees the old file or the new one, never a mix.
+:func:`atomic_write` is the one writer of every file the package produces (memories, policies,
+checkpoint files, configs, CSV rewrites, reports and their figures). It writes to a temporary file
+in the same directory, flushes it to disk, then renames it over the target: a reader sees the old
+file or the new one, never a mix. It also
+
+- refuses a target that exists and is not a regular file (a directory, a device such as
+  ``/dev/null``, a FIFO, a socket), since renaming over it would replace it by a file; a symbolic
+  link to a regular file is followed, and the file it points to is what gets replaced;
+- gives the new file the mode a plain ``open()`` would (``0o666`` less the umask), or the mode of
+  the file it replaces;
+- turns any failure of the write (disk full, no permission, a read-only filesystem), including one
+  that a library wraps in its own exception (``torch.save`` raises ``RuntimeError``), into an
+  ``OSError`` that names the file and the cause, with the temporary file removed and the target
+  untouched.
 """
 
 from __future__ import annotations
 
+import io
 import os
+import stat
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -14,34 +28,140 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_savez", "synced_write"]
+__all__ = ["atomic_write", "atomic_savez", "check_target", "synced_write"]
+
+Data = bytes | str | Callable[[BinaryIO], None]
 
 
-def synced_write(path: str | os.PathLike, data: bytes | str | Callable[[BinaryIO], None]) -> None:
-    """Write ``data`` (bytes, text, or a function writing to the open binary file) and fsync it."""
-    with open(path, "wb") as f:
+class _File(io.FileIO):
+    """A file that remembers the first error of a write, so that a library's own wrapping of it
+    (torch's ``RuntimeError``) can be traced back to the cause."""
+
+    error: OSError | None = None
+
+    def write(self, b) -> int:
+        try:
+            return super().write(b)
+        except OSError as e:
+            self.error = self.error or e
+            raise
+
+
+def _error(cause: OSError, message: str) -> OSError:
+    """An ``OSError`` with ``cause``'s errno whose text is ``message`` alone (no ``[Errno N]`` prefix)."""
+    e = OSError(message)
+    e.errno = cause.errno  # (setting strerror or filename too would bring the prefix back)
+    return e
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISSOCK, "a socket")):  # fmt: skip
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_target(path: str | os.PathLike) -> Path:
+    """The file that writing ``path`` replaces: ``path`` itself, or the file a symbolic link points to.
+
+    Raises ``ValueError`` if that exists and is not a regular file (nothing is written then).
+    """
+    path = Path(path)
+    target = path.resolve() if path.is_symlink() else path
+    try:
+        mode = os.stat(target).st_mode
+    except FileNotFoundError:
+        return target
+    except OSError as e:
+        raise _error(e, f"cannot write {path}: {e.strerror}") from None
+    if not stat.S_ISREG(mode):
+        shown = path if target == path else f"{path} (a link to {target})"
+        raise ValueError(f"{shown} is {_kind(mode)}, not a file: give the path of a file to write (nothing written)")
+    return target
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _write_file(path: str | os.PathLike, data: Data, shown: Path) -> None:
+    """Write ``data`` into the file at ``path`` and fsync it; any failure becomes an ``OSError`` naming ``shown``."""
+    try:
+        raw = _File(path, "wb")
+    except OSError as e:
+        raise _error(e, f"could not write {shown}: {e.strerror}") from None
+    f = io.BufferedWriter(raw)
+    try:
+        _write_into(f, raw, data, shown)
+    except BaseException:
+        try:
+            f.close()
+        except OSError:  # the buffer's rest cannot be written either: the error above says why
+            raw.close()
+        raise
+    f.close()
+
+
+def _write_into(f: io.BufferedWriter, raw: _File, data: Data, shown: Path) -> None:
+    try:
         if callable(data):
             data(f)
         else:
             f.write(data.encode() if isinstance(data, str) else data)
         f.flush()
-        os.fsync(f.fileno())
+        os.fsync(raw.fileno())
+    except Exception as e:
+        cause = raw.error if raw.error is not None else e if isinstance(e, OSError) else None
+        if cause is None:
+            raise
+        raise _error(cause, f"could not write {shown}: {cause.strerror or cause} (nothing was written)") from None
 
 
-def atomic_write(path: str | os.PathLike, data: bytes | str | Callable[[BinaryIO], None]) -> Path:
-    """Replace ``path`` by ``data`` atomically (temporary file, fsync, rename); return the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+def synced_write(path: str | os.PathLike, data: Data) -> None:
+    """Write ``data`` (bytes, text, or a function writing to the open binary file) into a new file and
+    fsync it (for files inside a directory that is itself renamed into place, as checkpoints are)."""
+    path = check_target(path)
+    _write_file(path, data, path)
+
+
+def atomic_write(path: str | os.PathLike, data: Data) -> Path:
+    """Replace ``path`` by ``data`` atomically (temporary file, fsync, rename); return the path.
+
+    See the module docstring for what is refused and how failures are reported.
+    """
+    shown = Path(path)
+    target = check_target(shown)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        mode = stat.S_IMODE(os.stat(target).st_mode) if target.exists() else 0o666 & ~_umask()
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as e:
+        raise _error(e, f"could not write {shown}: {e.strerror}") from None
     os.close(fd)
     try:
-        synced_write(tmp, data)
-        os.replace(tmp, path)
+        os.chmod(tmp, mode)
+        _write_file(tmp, data, shown)
+        os.replace(tmp, target)
+    except OSError as e:
+        _remove(tmp)
+        if str(shown) in str(e):
+            raise
+        raise _error(e, f"could not write {shown}: {e.strerror or e} (nothing was written)") from None
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        _remove(tmp)
         raise
-    return path
+    return shown
+
+
+def _remove(tmp: str) -> None:
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
 
 
 def atomic_savez(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:

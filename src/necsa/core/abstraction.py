@@ -80,6 +80,11 @@ class GridAbstraction:
             if projection is None:
                 projection = truncated_gaussian_projection(self.in_dim, projection_dim, seed)
             self.projection = np.ascontiguousarray(projection, dtype=np.float64)
+            if self.projection.shape != (self.in_dim, projection_dim):
+                shape = (self.in_dim, projection_dim)
+                raise ValueError(f"the projection matrix has shape {self.projection.shape}, expected {shape}")
+            if not np.isfinite(self.projection).all():
+                raise ValueError("the projection matrix holds non-finite values")
             z_low, z_high = projected_bounds(self.low, self.high, self.projection)
         if grid_bounds is not None:
             z_low, z_high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in grid_bounds)

@@ -26,6 +26,8 @@ _MIN_RECENT = 4096
 _LAST = np.int32
 _MAX_EPISODES = 2**31 - 1  # episodes a bounded memory can count
 _NEVER = 2**62  # an episode index later than any real one
+_MAX_COUNT = 2**53  # occurrence counts and episode counts beyond this would lose exactness (and later wrap)
+_SUM_TOLERANCE = 1e-6  # relative: how far a saved running sum may be from the one its patterns give
 
 
 @dataclass(frozen=True)
@@ -450,8 +452,12 @@ class _Table:
             pos = np.minimum(np.searchsorted(keys[:k], keys[k:]), k - 1)
             if (keys[:k][pos] == keys[k:]).any():
                 raise ValueError("memory runs share keys: the file is corrupt")
-        if n and (counts.min() < 1 or not np.isfinite(sums).all()):
-            raise ValueError("memory has counts below 1 or non-finite return sums: the file is corrupt")
+        if n and (counts.min() < 1 or counts.max() > _MAX_COUNT):
+            raise ValueError(
+                f"memory's counts must be in [1, 2^53], found {counts.min()}..{counts.max()}: the file is corrupt"
+            )
+        if n and not np.isfinite(sums).all():
+            raise ValueError("memory's sums hold non-finite values: the file is corrupt")
         if not (math.isfinite(state.sum_of_averages) and math.isfinite(state.sum_of_weights)):
             raise ValueError("memory's running sums are not finite: the file is corrupt")
         last = None if state.last is None else np.asarray(state.last)
@@ -475,6 +481,44 @@ class _Table:
             live_recent = last[k:][~dead[k:]]
             t.recent_floor = int(live_recent.min()) if live_recent.size else _NEVER
         return t
+
+
+def _check_table(t: _Table, i: int, n0: float, g_min: float, g_max: float, n_episodes: int) -> None:
+    """The invariants a restored table must hold, or a ValueError naming the field: every average
+    ``E_p / eta_p`` lies in the return range, the running sums are those its patterns give, and no
+    pattern was last updated by an episode that has not happened."""
+    sums = np.concatenate([t.main.sums, t.recent.sums])
+    counts = np.concatenate([t.main.counts, t.recent.counts])
+    live = counts > 0  # (tombstones of a bounded table have count 0)
+    s, c = sums[live], counts[live].astype(np.float64)
+    if not s.shape[0]:
+        return
+    avg = s / c
+    slack = 1e-9 * (abs(g_min) + abs(g_max) + 1.0)
+    if avg.min() < g_min - slack or avg.max() > g_max + slack:
+        raise ValueError(
+            f"table {i}: pattern averages (sums / counts) span [{avg.min():.6g}, {avg.max():.6g}], outside the "
+            f"return range [g_min, g_max] = [{g_min:.6g}, {g_max:.6g}] they were made in: the file is corrupt"
+        )
+    terms = avg if n0 == 0.0 else s / (c + n0)
+    exact = float(terms.sum())
+    if abs(t.sum_a - exact) > _SUM_TOLERANCE * (float(np.abs(terms).sum()) + 1.0):
+        raise ValueError(
+            f"table {i}: sum_of_averages is {t.sum_a!r}, but its patterns give {exact!r}: the file is corrupt"
+        )
+    if n0 != 0.0:
+        w = float((1.0 / (c + n0)).sum())
+        if abs(t.sum_w - w) > _SUM_TOLERANCE * (w + 1.0):
+            raise ValueError(
+                f"table {i}: sum_of_weights is {t.sum_w!r}, but its patterns give {w!r}: the file is corrupt"
+            )
+    if t.bounded:
+        last = np.concatenate([t.main.last, t.recent.last])[live]
+        if last.max() >= max(n_episodes, 1):
+            raise ValueError(
+                f"table {i}: a pattern was last updated by episode {int(last.max())}, but only {n_episodes} "
+                "episodes were added: the file is corrupt"
+            )
 
 
 class EpisodicMemory:
@@ -681,18 +725,41 @@ class EpisodicMemory:
 
         ``copy=False`` adopts the snapshot's arrays (they must not be used elsewhere afterwards).
         """
-        tables = [_Table.from_state(t, copy) for t in state.tables]
+        tables = []
+        for i, t in enumerate(state.tables):
+            try:
+                tables.append(_Table.from_state(t, copy))
+            except ValueError as e:
+                raise ValueError(f"table {i}: {e}") from None
         if not tables:
             raise ValueError("memory has no pattern table: the file is corrupt")
+        for name in ("g_min", "g_max", "return_sum"):
+            v = getattr(state, name)
+            if not isinstance(v, int | float) or math.isnan(v) or (name == "return_sum" and not math.isfinite(v)):
+                raise ValueError(f"{name} is {v!r}, not a number: the file is corrupt")
+        unset = state.g_min == math.inf and state.g_max == -math.inf  # no return seen yet (and no score range)
+        if not unset and not (math.isfinite(state.g_min) and math.isfinite(state.g_max)):
+            raise ValueError(
+                f"the return range [g_min, g_max] = [{state.g_min}, {state.g_max}] is not finite: the file is corrupt"
+            )
         if any(len(t) for t in tables) and not (state.g_min <= state.g_max):
-            raise ValueError("memory has patterns but no return range: the file is corrupt")
-        if not math.isfinite(state.return_sum) or (state.baseline is not None and not math.isfinite(state.baseline)):
-            raise ValueError("memory's return sum or baseline is not finite: the file is corrupt")
+            raise ValueError("memory has patterns but no return range (g_min, g_max): the file is corrupt")
+        n_ep = state.n_episodes
+        if isinstance(n_ep, bool) or not isinstance(n_ep, int | np.integer) or not 0 <= n_ep <= _MAX_COUNT:
+            raise ValueError(f"n_episodes is {n_ep!r}, not an integer in [0, 2^53]: the file is corrupt")
+        if any(len(t) for t in tables) and n_ep < 1:
+            raise ValueError("memory has patterns but n_episodes is 0: the file is corrupt")
+        if unset and n_ep > 0:
+            raise ValueError(f"n_episodes is {n_ep} but no return range was saved: the file is corrupt")
+        if state.baseline is not None and not math.isfinite(state.baseline):
+            raise ValueError(f"baseline is {state.baseline!r}, not finite: the file is corrupt")
         bounded = {t.bounded for t in tables}
         if len(bounded) > 1 or (bounded == {True}) != (capacity is not None):
             raise ValueError("memory's bounded tables do not fit its capacity setting: the file is corrupt")
         if capacity is not None and any(len(t) > capacity for t in tables):
             raise ValueError(f"memory holds more patterns than its capacity {capacity}: the file is corrupt")
+        for i, t in enumerate(tables):
+            _check_table(t, i, prior, state.g_min, state.g_max, n_ep)
         m = cls(prior=prior, tables=len(tables), capacity=capacity)
         m._tables = tables
         m.g_min, m.g_max, m.n_episodes = float(state.g_min), float(state.g_max), int(state.n_episodes)

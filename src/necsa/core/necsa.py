@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,6 +41,8 @@ def as_floats(name: str, a) -> np.ndarray:
     """``a`` as a float64 array, or a ValueError naming it (strings, objects, ragged lists...)."""
     try:
         return np.asarray(a, dtype=np.float64)
+    except OverflowError:  # a Python int beyond float range
+        raise ValueError(f"{name} holds a number beyond float range (at most about 1.8e308; scale it down)") from None
     except (TypeError, ValueError) as e:
         raise ValueError(f"{name} must be an array of numbers: {e}") from None
 
@@ -79,9 +83,58 @@ def _is_integer(v) -> bool:
 
 def _real(name: str, v) -> float:
     """``v`` as a finite float, or a ValueError naming the setting."""
-    if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating) and math.isfinite(v)
+    except OverflowError:  # a Python int beyond float range
+        ok = False
+    if not ok:
         raise ValueError(f"{name} must be a finite number, got {v!r}")
     return float(v)
+
+
+class _OneThread:
+    """A core's guard against use from two threads at once (the core is single-threaded).
+
+    Entering it from a second thread while another thread is inside raises ``RuntimeError`` at once,
+    before anything changes; the thread inside may enter again (``process_episode`` calls ``process``).
+    """
+
+    __slots__ = ("_lock", "_owner", "_depth")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._owner: int | None = None
+        self._depth = 0
+
+    def __enter__(self) -> _OneThread:
+        me = threading.get_ident()
+        if self._owner == me:
+            self._depth += 1
+            return self
+        if not self._lock.acquire(blocking=False):
+            raise RuntimeError(
+                "this Necsa core is in use by another thread: a core is single-threaded, so give each thread "
+                "its own core or serialise the calls with a lock (nothing was changed)"
+            )
+        self._owner, self._depth = me, 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._depth -= 1
+        if not self._depth:
+            self._owner = None
+            self._lock.release()
+
+
+def _one_thread(method):
+    """Run a :class:`Necsa` method inside the core's :class:`_OneThread` guard."""
+
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        with self._guard:
+            return method(self, *args, **kwargs)
+
+    return guarded
 
 
 @dataclass(frozen=True)
@@ -177,13 +230,15 @@ class NecsaConfig:
             raise ValueError(f"target_hit_rate must be in (0, 1] (a fraction of windows), got {target!r}")
         object.__setattr__(self, "target_hit_rate", target)
         k = self.calibration_steps
+        if _is_integer(k) and k > 2**53:
+            raise ValueError(f"calibration_steps must be at most 2^53, got {k!r}")
         if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
             raise ValueError(f"calibration_steps must be an integer >= 1, got {k!r}")
         object.__setattr__(self, "calibration_steps", int(k))
         if self.score_range is not None:
             try:
                 lo, hi = (float(v) for v in self.score_range)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise ValueError(
                     f"score_range must be None or a pair (lo, hi) of numbers, got {self.score_range!r}"
                 ) from None
@@ -307,6 +362,11 @@ class Necsa:
     :param baseline, baseline_rate, form, gamma, backoff, prior: the variants of SPEC section 10
         (keyword only; the defaults are the paper's method), see :class:`NecsaConfig`.
     :param capacity: bound the memory to this many patterns, least recently updated evicted (SPEC 11).
+
+    A core is single-threaded: feed it from one thread (or serialise the calls). Its methods that
+    read or change the memory (``process``, ``revise``, ``add``, ``deltas``, ``save``,
+    ``load_memory``, a stream's ``step``) raise ``RuntimeError``, changing nothing, when called while
+    another thread is inside one of them.
     """
 
     def __init__(
@@ -332,8 +392,8 @@ class Necsa:
         _projection: np.ndarray | None = None,
     ) -> None:
         self.config = NecsaConfig(
-            low=tuple(np.asarray(low, dtype=np.float64).reshape(-1)),
-            high=tuple(np.asarray(high, dtype=np.float64).reshape(-1)),
+            low=tuple(as_floats("low", low).reshape(-1)),
+            high=tuple(as_floats("high", high).reshape(-1)),
             grid=grid,
             order=order,
             epsilon=epsilon,
@@ -351,6 +411,7 @@ class Necsa:
             capacity=capacity,
         )
         c = self.config
+        self._guard = _OneThread()
         self.calibration: Calibration | None = None  # the auto abstraction's choice, once made
         self._calibration_data: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] | None = None
         if c.projection_dim == "auto":  # until calibrated: the given bounds, no projection (keys unused)
@@ -420,6 +481,7 @@ class Necsa:
                     "(process / the 'episode' revision mode) or leave the setting at its default"
                 )
 
+    @_one_thread
     def deltas(self, keys) -> np.ndarray:
         """Batch lookup for replay buffers: ``epsilon * (c_p - b)`` per key, 0 for unknown keys.
 
@@ -511,6 +573,7 @@ class Necsa:
         b, beta = self.memory.baseline, self.config.baseline_rate
         self.memory.baseline = rev.window_score if b is None else (1.0 - beta) * b + beta * rev.window_score
 
+    @_one_thread
     def revise(self, x, rewards) -> Revision:
         """Revise one finished episode with the current memory, without adding it to the memory.
 
@@ -520,6 +583,7 @@ class Necsa:
         _, r, keys, g, _ = self._episode(x, rewards)
         return self._revise(r, keys, g, None, add=False)
 
+    @_one_thread
     def add(self, revision: Revision) -> None:
         """Add an episode, as returned by :meth:`revise`, to the memory (and move the behaviour baseline)."""
         if self.calibrating:
@@ -567,6 +631,7 @@ class Necsa:
             replayed.append(keys[-1])
         return tuple(replayed)
 
+    @_one_thread
     def process(self, x, rewards, values=None) -> Revision:
         """Revise one finished episode with the memory as it stood before it, then add it.
 
@@ -597,6 +662,7 @@ class Necsa:
         return EpisodeStream(self, n_envs)
 
     # ------------------------------------------------------------------ saving
+    @_one_thread
     def save(self, path: str | os.PathLike) -> Path:
         """Write config and memory to one ``.npz`` file, atomically (temporary file, then rename)."""
         path = Path(path)
@@ -647,7 +713,10 @@ class Necsa:
         """
         meta, arrays = _read(Path(path))
         auto = meta["config"].get("projection_dim") == "auto"
-        core = cls.from_config_dict(meta["config"], projection=None if auto else arrays.get("projection"))
+        try:
+            core = cls.from_config_dict(meta["config"], projection=None if auto else arrays.get("projection"))
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
         if auto:
             core._restore_calibration(meta, arrays, path)
         core.memory = _memory_from(meta, arrays, path, core.config)
@@ -674,7 +743,9 @@ class Necsa:
             lengths = arrays["calib_lengths"]
             x, r = arrays["calib_x"], arrays["calib_r"]
             has_v, v = arrays["calib_has_values"], arrays["calib_values"]
-            if (lengths.ndim != 1 or (lengths < 0).any() or x.ndim != 2 or x.shape != (int(lengths.sum()), c.dim)
+            if lengths.ndim != 1 or (lengths < 1).any():
+                raise ValueError("calib_lengths holds an episode of length < 1 (every kept episode has a step)")
+            if (x.ndim != 2 or x.shape != (int(lengths.sum()), c.dim)
                     or r.shape != (x.shape[0],) or v.shape != r.shape or has_v.shape != lengths.shape):  # fmt: skip
                 raise ValueError("the calibration arrays do not fit together")
             if not (np.isfinite(x).all() and np.isfinite(r).all() and np.isfinite(v).all()):
@@ -694,6 +765,7 @@ class Necsa:
         except TypeError as e:
             raise ValueError(f"saved config is not a NECSA config: {e}") from None
 
+    @_one_thread
     def load_memory(self, path: str | os.PathLike) -> None:
         """Replace this core's memory by a saved one, after checking the file fits this core.
 
@@ -767,6 +839,13 @@ def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, arrays
 
 
+def _int_field(name: str, v) -> int:
+    """A saved integer field as an int, or a ValueError naming it (1.5, "3", true are no counts)."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{name} is {v!r}, not an integer: the file is corrupt")
+    return v
+
+
 def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> EpisodicMemory:
     g_min = meta.get("g_min")
     g_max = meta.get("g_max")
@@ -782,7 +861,7 @@ def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> Episodi
                     keys=arrays[f"keys{suffix}"],
                     sums=arrays[f"sums{suffix}"],
                     counts=arrays[f"counts{suffix}"],
-                    main_size=int(t["main_size"]),
+                    main_size=_int_field(f"table {i} main_size", t["main_size"]),
                     sum_of_averages=float(t["sum_of_averages"]),
                     sum_of_weights=float(t.get("sum_of_weights", 0.0)),
                     last=arrays.get(f"last{suffix}"),
@@ -793,7 +872,7 @@ def _memory_from(meta: dict, arrays: dict, path, config: NecsaConfig) -> Episodi
             tables=tuple(tables),
             g_min=math.inf if g_min is None else float(g_min),
             g_max=-math.inf if g_max is None else float(g_max),
-            n_episodes=int(meta.get("n_episodes", 0)),
+            n_episodes=_int_field("n_episodes", meta.get("n_episodes", 0)),
             return_sum=float(meta.get("return_sum", 0.0)),
             baseline=None if baseline is None else float(baseline),
         )

@@ -77,6 +77,10 @@ class EpisodeStream:
         :param rewards: raw rewards of this step, shape ``(n_envs,)``.
         :param dones: termination *or* truncation, shape ``(n_envs,)``: both end a NECSA episode.
         """
+        with self.core._guard:  # a core and its streams are single-threaded (Necsa's docstring)
+            return self._step(x, rewards, dones)
+
+    def _step(self, x, rewards, dones) -> list[FinishedEpisode]:
         x = as_floats("x", x)
         r = as_floats("rewards", rewards)
         try:
@@ -106,6 +110,10 @@ class EpisodeStream:
 
     def close(self, env: int) -> FinishedEpisode:
         """End env ``env``'s open episode now, process it, and start a new one."""
+        with self.core._guard:
+            return self._close(env)
+
+    def _close(self, env: int) -> FinishedEpisode:
         ep = self._episodes[env]
         if ep.t == 0:
             raise ValueError(f"env {env} has no steps in its open episode: nothing to close")

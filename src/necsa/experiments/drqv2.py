@@ -38,7 +38,7 @@ from torch import nn
 
 from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.dmc import ACTION_REPEAT, FRAMES, dmc_state, make_dmc_env, set_dmc_state
-from necsa.io import synced_write
+from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
     from necsa import Necsa
@@ -388,13 +388,13 @@ class DrQv2Backbone:
 
     def save_policy(self, path: Path) -> None:
         flat = {f"{name}.{k}": v for name, m in self._modules().items() for k, v in m.state_dict().items()}
-        torch.save(flat, path)
+        atomic_write(path, lambda f: torch.save(flat, f))
 
     def save(self, directory: Path) -> None:
         blob = {f"net/{k}": m.state_dict() for k, m in self._modules().items()}
         blob.update({f"opt/{k}": o.state_dict() for k, o in self.opts.items()})
         blob["torch_rng"] = torch.get_rng_state()
-        torch.save(blob, directory / "model.pt")
+        synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
         values, arrays = self.buffer.state()
         env_values, env_arrays = dmc_state(self.env)
         eval_values, eval_arrays = dmc_state(self.eval_env)

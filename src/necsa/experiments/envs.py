@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from necsa.experiments.atari import is_atari, make_atari_env
 
-__all__ = ["is_atari", "is_dmc", "make_env"]
+__all__ = ["check_vector_spaces", "is_atari", "is_dmc", "make_env"]
 
 
 def is_dmc(env_id: str) -> bool:
@@ -27,3 +27,21 @@ def make_env(env_id: str, training: bool = True):
         return gym.make(env_id)
     except gym.error.Error as e:
         raise ValueError(f"unknown env {env_id!r} ({e}); MuJoCo tasks are named like Hopper-v5") from None
+
+
+def check_vector_spaces(env, env_id: str, algo: str) -> None:
+    """Raise a ValueError naming the problem unless ``env`` has vector observations and continuous
+    actions (``Box`` spaces), which the state-vector backbones (TD3, DDPG) and NECSA's grid need."""
+    from gymnasium import spaces
+
+    obs, act = env.observation_space, env.action_space
+    if not isinstance(obs, spaces.Box) or not obs.shape:
+        raise ValueError(
+            f"{env_id} has {type(obs).__name__} observations ({obs}); --algo {algo} needs a vector of numbers "
+            "(a Box observation space): use a MuJoCo task, or wrap the env to give one"
+        )
+    if not isinstance(act, spaces.Box):
+        raise ValueError(
+            f"{env_id} has {type(act).__name__} actions ({act}); --algo {algo} needs continuous actions "
+            "(a Box action space), such as the MuJoCo tasks' (Atari games: --algo dqn or rainbow)"
+        )

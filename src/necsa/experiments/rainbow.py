@@ -27,7 +27,7 @@ from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import global_rng_state, set_global_rng_state
 from necsa.experiments.envs import make_env
 from necsa.experiments.run import EVAL_EPSILON
-from necsa.io import synced_write
+from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
     from necsa import Necsa
@@ -152,14 +152,14 @@ class RainbowBackbone:
     def save_policy(self, path: Path) -> None:
         import torch
 
-        torch.save(self.algorithm.state_dict(), path)
+        atomic_write(path, lambda f: torch.save(self.algorithm.state_dict(), f))
 
     def save(self, directory: Path) -> None:
         import torch
 
         algorithm, buffer = self.algorithm, self.buffer
         blob = {"algorithm": algorithm.state_dict(), "optim": algorithm.optim.state_dict()}
-        torch.save(dict(blob, torch_rng=torch.get_rng_state()), directory / "model.pt")
+        synced_write(directory / "model.pt", lambda f: torch.save(dict(blob, torch_rng=torch.get_rng_state()), f))
         arrays = {f"meta/{k}": v for k, v in _flatten(buffer._meta).items()}
         arrays["weight"] = buffer.weight._value
         if hasattr(buffer, "raw_rew"):

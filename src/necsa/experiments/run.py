@@ -43,13 +43,16 @@ if TYPE_CHECKING:
     from necsa.experiments.train import TrainConfig
 
 __all__ = [
+    "BOOKKEEPING",
     "Backbone",
     "CsvLog",
     "EPISODE_COLUMNS",
     "EVAL_COLUMNS",
     "EVAL_EPSILON",
+    "RESUME_OVERRIDES",
     "RUN_STATE",
     "Run",
+    "check_resumable",
     "count_rows",
     "eval_columns",
     "episode_columns",
@@ -72,6 +75,34 @@ EPISODE_COLUMNS = [
     "positive_fraction",
 ]
 RUN_STATE = "run.json"  # this layer's bookkeeping in a checkpoint directory
+# settings that never go into a run's identity (how it is shown, not what it computes)
+BOOKKEEPING = ("out", "quiet", "threads", "device")
+# settings that may change when a run is resumed (they do not change what is computed)
+RESUME_OVERRIDES = ("quiet", "threads", "device")
+
+
+def check_resumable(settings: dict, recorded: dict | None, checkpoint_step: int, where: Path) -> None:
+    """Refuse to continue a checkpoint under settings it was not trained with.
+
+    ``settings``: the run's resolved settings now (``config.json`` with the resume's overrides, as a
+    dict); ``recorded``: those saved in the checkpoint (None in checkpoints written before they were,
+    where only the step count can be checked). :data:`BOOKKEEPING` may differ; a setting that only
+    one of the two has (one added by a newer necsa) is not compared.
+    """
+    now = json.loads(json.dumps(settings))  # as JSON holds them (tuples are lists)
+    if recorded is not None:
+        diff = sorted(k for k in now.keys() & recorded.keys() if k not in BOOKKEEPING and now[k] != recorded[k])
+        if diff:
+            shown = ", ".join(f"{k}: {recorded[k]!r} in the checkpoint, {now[k]!r} now" for k in diff)
+            raise ValueError(
+                f"{where.parent.parent}/config.json no longer matches its checkpoint {where.name} ({shown}): "
+                "restore the recorded settings, or start a new run in another --out (nothing was touched)"
+            )
+    if now["steps"] < checkpoint_step:
+        raise ValueError(
+            f"{where.parent.parent}: steps {now['steps']} is below the checkpoint's step {checkpoint_step}: "
+            "restore the recorded steps (nothing was touched)"
+        )
 
 
 def eval_columns(unit: str = "step") -> list[str]:
@@ -254,6 +285,7 @@ class Run:
             return None
         state["checkpoint_step"] = step
         extra = dict(state, wall_seconds=state["wall_seconds"] + time.perf_counter() - self._t0)
+        extra["config"] = dataclasses.asdict(self.config)  # what --resume checks config.json against
         extra["eval_rows"] = count_rows(self.run_dir / "eval.csv")
         extra["episode_rows"] = count_rows(self.run_dir / "episodes.csv")
         return extra
@@ -299,11 +331,13 @@ class Run:
             for name in ("eval.csv", "episodes.csv"):
                 (run_dir / name).unlink(missing_ok=True)
         else:
-            self.backbone.restore(checkpoint)
             if (checkpoint / RUN_STATE).exists():
                 extra = json.loads((checkpoint / RUN_STATE).read_text())
             else:  # written before run.json existed: the bookkeeping is in the backbone's state.json
                 extra = json.loads((checkpoint / "state.json").read_text())["run"]
+            recorded = extra.pop("config", None)
+            check_resumable(dataclasses.asdict(config), recorded, int(extra["checkpoint_step"]), checkpoint)
+            self.backbone.restore(checkpoint)
             self.state.update(extra)
             self.state["resumed_at"] = [*self.state["resumed_at"], self.backbone.step]
             self.state["resumed_on"] = [*self.state.get("resumed_on", []), _cpu_model()]  # the CPU of each resume

@@ -41,7 +41,7 @@ from necsa.experiments.checkpoint import (
 )
 from necsa.experiments.envs import is_atari, make_env
 from necsa.experiments.run import EVAL_EPSILON
-from necsa.io import synced_write
+from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
     from necsa import Necsa
@@ -246,7 +246,7 @@ class SB3Backbone:
         import torch
 
         self.model.policy.set_training_mode(False)
-        torch.save(self.model.policy.state_dict(), path)
+        atomic_write(path, lambda f: torch.save(self.model.policy.state_dict(), f))
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, directory: Path) -> None:
@@ -255,7 +255,7 @@ class SB3Backbone:
         model = self.model
         blob = {"policy": model.policy.state_dict(), "torch_rng": torch.get_rng_state()}
         blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
-        torch.save(blob, directory / "model.pt")
+        synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
         buf = model.replay_buffer
         arrays = _buffer_arrays(buf)
         env_json, env_arrays = env_state(self.env)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from necsa.experiments.lock import RunBusy, run_lock
 from necsa.experiments.train import (
     BOOKKEEPING,
     NECSA_ONLY,
@@ -35,16 +36,21 @@ from necsa.experiments.train import (
     TrainConfig,
     is_finished,
     load_config,
-    resume,
+    resume_locked,
     settings_diff,
-    train,
+    train_locked,
 )
+from necsa.io import atomic_write
 
 __all__ = [
     "NECSA_ONLY",
+    "SWEEP_FIXED",
+    "SWEEP_KEYS",
     "SweepResult",
     "check_buildable",
+    "check_setting_name",
     "expand",
+    "load_sweep_file",
     "parse_seeds",
     "parse_setting",
     "run_name",
@@ -142,6 +148,81 @@ def _typed(name: str, type_: str, text: str) -> Any:
         raise ValueError(f"--set {name}={text}: {text!r} is not a valid {type_}") from None
 
 
+# the keys of a sweep file besides [set] and [fixed] (``necsa sweep --file``), with what each holds
+SWEEP_KEYS = {
+    "env": "a task or a list of tasks", "algo": "a backbone or a list of them", "necsa": "on, off or a list of both",
+    "seeds": "a text like 0-4 or a list of integers", "out": "a directory", "workers": "an integer",
+    "ray": "a Ray address", "set": "a table of settings to cross", "fixed": "a table of settings for every run",
+}  # fmt: skip
+SWEEP_FIXED = ("steps", "eval_every", "eval_episodes", "learning_starts", "checkpoint_every", "device")
+
+
+def load_sweep_file(path: str | os.PathLike) -> dict[str, Any]:
+    """A sweep TOML file, checked: ``env``/``algo``/``necsa`` as lists, ``seeds`` as a list of integers,
+    ``set`` as a dict of value lists, ``fixed`` (with the top-level :data:`SWEEP_FIXED` keys) as a dict;
+    a ValueError names the file, the key and what it should hold."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            spec = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not a valid TOML file ({e})") from None
+    unknown = sorted(set(spec) - set(SWEEP_KEYS) - set(SWEEP_FIXED))
+    if unknown:
+        known = ", ".join(sorted({*SWEEP_KEYS, *SWEEP_FIXED}))
+        raise ValueError(f"{path}: unknown keys {', '.join(unknown)}; known: {known}")
+
+    def fail(key: str, what: str | None = None) -> ValueError:
+        return ValueError(f"{path}: {key} = {spec[key]!r}: give {what or SWEEP_KEYS[key]}")
+
+    out: dict[str, Any] = {}
+    for key in ("env", "algo", "necsa"):
+        if key in spec:
+            v = [spec[key]] if isinstance(spec[key], str | bool) else spec[key]
+            if not isinstance(v, list) or not v or not all(isinstance(e, str | bool) for e in v):
+                raise fail(key)
+            out[key] = v
+    if "seeds" in spec:
+        try:
+            out["seeds"] = parse_seeds(spec["seeds"])
+        except ValueError:
+            raise fail("seeds") from None
+    for key, kind in (("out", str), ("ray", str), ("workers", int)):
+        if key in spec:
+            if isinstance(spec[key], bool) or not isinstance(spec[key], kind):
+                raise fail(key)
+            out[key] = spec[key]
+    for key in ("set", "fixed"):
+        if key in spec and not isinstance(spec[key], dict):
+            raise fail(key, f"a table ([{key}] with NAME = VALUE lines)")
+    grid = {}
+    for name, values in spec.get("set", {}).items():
+        check_setting_name(name, f"{path}: [set] {name}")
+        values = values if isinstance(values, list) else [values]
+        if not values or any(isinstance(v, dict | list) for v in values):
+            raise ValueError(f"{path}: [set] {name} = {spec['set'][name]!r}: give a value or a list of values")
+        grid[name] = [tuple(v) if isinstance(v, list) else v for v in values]
+    out["set"] = grid
+    fixed = dict(spec.get("fixed", {}))
+    fixed.update({k: spec[k] for k in SWEEP_FIXED if k in spec})
+    for name in fixed:
+        check_setting_name(name, f"{path}: [fixed] {name}", fixed=True)
+    out["fixed"] = fixed
+    return out
+
+
+def check_setting_name(name: str, where: str, fixed: bool = False) -> None:
+    """A ValueError naming ``where`` unless ``name`` is a setting a sweep may cross (``--set``), or with
+    ``fixed``, give every run (``[fixed]``: also ``device``, ``threads``, ``quiet``); never env, algo,
+    necsa, seed or out, which the sweep sets."""
+    types = _field_types()
+    barred = {"env", "algo", "necsa", "seed", "out"} | (set() if fixed else set(BOOKKEEPING))
+    if name not in types or name in barred:
+        known = ", ".join(sorted(set(types) - barred))
+        raise ValueError(f"{where}: unknown setting {name!r}; known: {known}")
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, bool):
         return "on" if v else "off"
@@ -179,6 +260,9 @@ def expand(
     for k in list(grid):
         if k in ("algo", "necsa", "seed"):
             raise ValueError(f"--set {k}=...: use --{k}{'s' if k == 'seed' else ''} for that")
+        check_setting_name(k, f"--set {k}")
+    for k in fixed:
+        check_setting_name(k, f"setting {k}", fixed=True)
     names = sorted(grid)
     configs: dict[str, TrainConfig] = {}
     for env, algo in itertools.product(envs, algos):
@@ -197,7 +281,7 @@ def expand(
 def check_buildable(configs: Iterable[TrainConfig]) -> None:
     """Make each task's env once and each NECSA run's core, so that a task that does not exist or a
     setting only the core can judge (bounds, epsilon's range...) fails before any run starts."""
-    from necsa.experiments.envs import is_atari, is_dmc, make_env
+    from necsa.experiments.envs import check_vector_spaces, is_atari, is_dmc, make_env
     from necsa.experiments.train import build_core
 
     envs: dict[str, Any] = {}
@@ -205,6 +289,8 @@ def check_buildable(configs: Iterable[TrainConfig]) -> None:
         for c in configs:
             if c.env not in envs:
                 envs[c.env] = None if is_atari(c.env) or is_dmc(c.env) else make_env(c.env)
+                if envs[c.env] is not None:
+                    check_vector_spaces(envs[c.env], c.env, c.algo)
             if c.necsa:
                 try:
                     build_core(c, envs[c.env])
@@ -219,38 +305,31 @@ def check_buildable(configs: Iterable[TrainConfig]) -> None:
 # ----------------------------------------------------------------------------------------- one run
 def run_one(config: TrainConfig) -> str:
     """Run, resume or skip one run of a sweep; return ``finished``, ``skipped``, ``busy`` or ``failed``."""
-    import fcntl
-
     run_dir = config.run_dir
     if is_finished(run_dir):
         return "skipped"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    lock = open(run_dir / ".lock", "w")  # noqa: SIM115 (held for the whole run)
     try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        lock.close()
+        with run_lock(run_dir):
+            (run_dir / "error.txt").unlink(missing_ok=True)
+            try:
+                if (run_dir / "config.json").exists():
+                    diff = settings_diff(load_config(run_dir), config.resolved())
+                    if diff:
+                        raise ValueError(
+                            f"{run_dir} holds a run with other settings ({', '.join(diff)} differ): "
+                            "remove it or give the sweep another --out"
+                        )
+                    resume_locked(run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
+                else:
+                    train_locked(config)
+                return "finished"
+            except BaseException as e:
+                atomic_write(run_dir / "error.txt", "".join(traceback.format_exception(e)))
+                if not isinstance(e, Exception):
+                    raise
+                return "failed"
+    except RunBusy:
         return "busy"
-    try:
-        (run_dir / "error.txt").unlink(missing_ok=True)
-        if (run_dir / "config.json").exists():
-            diff = settings_diff(load_config(run_dir), config.resolved())
-            if diff:
-                raise ValueError(
-                    f"{run_dir} holds a run with other settings ({', '.join(diff)} differ): "
-                    "remove it or give the sweep another --out"
-                )
-            resume(run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
-        else:
-            train(config)
-        return "finished"
-    except BaseException as e:
-        (run_dir / "error.txt").write_text("".join(traceback.format_exception(e)))
-        if not isinstance(e, Exception):
-            raise
-        return "failed"
-    finally:
-        lock.close()
 
 
 def _config_json(config: TrainConfig) -> str:
@@ -365,9 +444,8 @@ def _run_local(todo, workers, status, bar, show) -> None:
                 log.close()
                 status[c.out] = {0: "finished", 3: "busy"}.get(proc.returncode, "failed")
                 if proc.returncode not in (0, 3) and not (c.run_dir / "error.txt").exists():
-                    (c.run_dir / "error.txt").write_text(
-                        f"the run's process exited with code {proc.returncode}; see log.txt\n"
-                    )
+                    why = f"the run's process exited with code {proc.returncode}; see log.txt\n"
+                    atomic_write(c.run_dir / "error.txt", why)
                 bar.update(1)
     finally:
         for proc in running:  # interrupted: stop the runs; they resume from their checkpoints
@@ -406,7 +484,7 @@ def _run_ray(todo, workers, address, status, bar, show) -> None:
                 status[c.out] = ray.get(ref)
             except Exception as e:  # the worker died (out of memory, node lost)
                 status[c.out] = "failed"
-                (c.run_dir / "error.txt").write_text(f"Ray task failed: {e}\n")
+                atomic_write(c.run_dir / "error.txt", f"Ray task failed: {e}\n")
             bar.update(1)
 
 

@@ -27,8 +27,10 @@ import numpy as np
 from necsa import Necsa
 from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.core.necsa import BASELINES, FORMS
-from necsa.experiments.envs import is_atari, is_dmc, make_env
+from necsa.experiments.envs import check_vector_spaces, is_atari, is_dmc, make_env
+from necsa.experiments.lock import run_lock
 from necsa.experiments.presets import get_preset
+from necsa.experiments.run import BOOKKEEPING, RESUME_OVERRIDES
 
 __all__ = [
     "ALGOS",
@@ -45,12 +47,15 @@ __all__ = [
     "SWEEP_FILES",
     "TrainConfig",
     "build_core",
+    "config_from_record",
     "is_finished",
     "load_config",
     "parse_score_range",
     "resume",
+    "resume_locked",
     "settings_diff",
     "train",
+    "train_locked",
 ]
 
 Algo = Literal["td3", "ddpg", "dqn", "rainbow", "drqv2"]
@@ -74,8 +79,6 @@ NECSA_ONLY = (
     "memory_capacity",
 )  # fmt: skip
 
-# settings that may change when a run is resumed (they do not change what is computed)
-RESUME_OVERRIDES = ("quiet", "threads", "device")
 
 # backbone settings per algorithm (SPEC section 8): the authors' TD3 for MuJoCo; for DQN and Rainbow the
 # authors' Atari settings (lr 1e-4, n-step 3, target update 500, batch 32, buffer 100k) with one
@@ -381,6 +384,12 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
         raise ValueError(f"{path}: not a readable run config ({e})") from None
     if not isinstance(record, dict) or "env" not in record:
         raise ValueError(f"{path}: not a run config (no env)")
+    return config_from_record(record, path)
+
+
+def config_from_record(record: dict, where: str | os.PathLike) -> TrainConfig:
+    """The resolved :class:`TrainConfig` of a recorded settings dict (``config.json``, a checkpoint's
+    ``run.json``); settings this version does not know are ignored, bad values name ``where``."""
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     values = {k: v for k, v in record.items() if k in fields}
     hidden = values.get("hidden_sizes", (256, 256))
@@ -389,8 +398,8 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
         values["score_range"] = "seen"  # runs recorded before the setting existed normalised by the returns seen
     try:
         return TrainConfig(**values).resolved()
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
 def is_finished(run_dir: str | os.PathLike) -> bool:
@@ -400,8 +409,6 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
 
 # files a sweep puts into a run directory before the run starts (they do not make it a run)
 SWEEP_FILES = frozenset({".lock", "error.txt", "log.txt"})
-# settings that never go into a run's identity (how it is shown, not what it computes)
-BOOKKEEPING = ("out", "quiet", "threads", "device")
 
 
 def settings_diff(a: TrainConfig, b: TrainConfig) -> list[str]:
@@ -440,25 +447,50 @@ def train(config: TrainConfig) -> Path:
 
     If ``config.out`` holds an unfinished run of the same settings, that run is continued (as
     :func:`resume` would); any other non-empty directory is refused before anything is written.
+    The run directory's lock (:func:`~necsa.experiments.lock.run_lock`) is held throughout: a
+    second process writing the same directory is refused, naming this one.
     """
+    config = config.resolved()
+    _holds_same_run(config)  # a foreign or finished directory is refused before the lock file goes into it
+    with run_lock(config.run_dir):
+        return train_locked(config)
+
+
+def train_locked(config: TrainConfig) -> Path:
+    """:func:`train` for a caller that holds the run directory's lock (a sweep's run)."""
     config = config.resolved()
     if _holds_same_run(config):
         print(f"{config.run_dir} holds this run, unfinished: continuing it", flush=True)
-        return resume(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
+        return resume_locked(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
     return _run(config, resume=False)
 
 
 def resume(run_dir: str | os.PathLike, **overrides) -> Path:
     """Continue a stopped or killed run from its last checkpoint (from the start if it has none).
 
-    ``overrides`` may set only :data:`RESUME_OVERRIDES` (``quiet``, ``threads``, ``device``).
+    ``overrides`` may set only :data:`RESUME_OVERRIDES` (``quiet``, ``threads``, ``device``). The
+    settings in ``config.json`` must be those the checkpoint was trained with (an edited
+    ``config.json`` is refused, naming the settings that differ). The run directory's lock is held
+    throughout, as in :func:`train`.
     """
+    _check_overrides(overrides)
+    load_config(run_dir)  # not a run directory: refused before the lock creates anything
+    with run_lock(run_dir):
+        return resume_locked(run_dir, **overrides)
+
+
+def _check_overrides(overrides: dict) -> None:
     bad = sorted(set(overrides) - set(RESUME_OVERRIDES))
     if bad:
         raise ValueError(
             f"--resume continues a run with its recorded settings; {', '.join(bad)} cannot change "
             f"(only {', '.join(RESUME_OVERRIDES)} can): start a new run instead"
         )
+
+
+def resume_locked(run_dir: str | os.PathLike, **overrides) -> Path:
+    """:func:`resume` for a caller that holds the run directory's lock."""
+    _check_overrides(overrides)
     config = load_config(run_dir)
     config.out = str(run_dir)
     config = dataclasses.replace(config, **overrides)
@@ -483,11 +515,17 @@ def _run(config: TrainConfig, resume: bool) -> Path:
 
     from necsa.experiments.run import execute
 
+    if config.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: torch sees no CUDA device here; use --device cpu or auto (nothing was run)")
     torch.set_num_threads(config.threads)
     core = None
-    if config.necsa:
-        probe = None if config.mode == "hidden" else make_env(config.env)  # the spaces the core grids
-        core = build_core(config, probe)
+    probe = None if PIXEL_ALGOS.get(config.algo) else make_env(config.env)  # the spaces the core grids
+    try:
+        if probe is not None:
+            check_vector_spaces(probe, config.env, config.algo)
+        if config.necsa:
+            core = build_core(config, probe)
+    finally:
         if probe is not None:
             probe.close()
     module, name = BACKBONES[config.algo]

@@ -10,6 +10,7 @@ import numpy as np
 
 from necsa.experiments.report.runs import Run, by_method, file_name, fmt_value
 from necsa.experiments.report.statistics import bootstrap_band, common_curves, global_seed
+from necsa.io import atomic_write
 
 __all__ = ["plot_curves", "plot_aggregates", "plot_ablations", "plot_density"]
 
@@ -21,6 +22,11 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig, path: Path) -> None:
+    """A figure as PNG through the package's one writer (atomic, refuses non-files)."""
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
 def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
@@ -45,7 +51,7 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         path = out / f"curves_{file_name(env)}.png"
-        fig.savefig(path, dpi=100)
+        _save(fig, path)
         plt.close(fig)
         paths.append(path)
     return paths
@@ -95,7 +101,7 @@ def plot_aggregates(
         ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     p1 = out / f"{name}.png"
-    fig.savefig(p1, dpi=100)
+    _save(fig, p1)
     plt.close(fig)
     if not profile:
         return [p1]
@@ -114,7 +120,7 @@ def plot_aggregates(
     ax.legend([Line2D([0], [0], color=colors[m], linewidth=2) for m in methods], methods, fontsize=8)
     fig.tight_layout()
     p2 = out / "performance_profile.png"
-    fig.savefig(p2, dpi=100)
+    _save(fig, p2)
     plt.close(fig)
     return [p1, p2]
 
@@ -139,7 +145,7 @@ def plot_ablations(abl: list[dict[str, Any]], runs: list[Run], out: Path) -> lis
         ax.legend(fontsize=8)
         fig.tight_layout()
         path = out / f"ablation_{file_name(a['env'])}_{a['setting']}.png"
-        fig.savefig(path, dpi=100)
+        _save(fig, path)
         plt.close(fig)
         paths.append(path)
     return paths
@@ -165,7 +171,7 @@ def plot_density(density: list[dict[str, Any]], out: Path) -> list[Path]:
         ax.legend(fontsize=8)
         fig.tight_layout()
         path = out / f"density_{file_name(env)}.png"
-        fig.savefig(path, dpi=100)
+        _save(fig, path)
         plt.close(fig)
         paths.append(path)
     return paths

@@ -35,6 +35,8 @@ __all__ = [
     "kind_of",
     "method_labels",
     "by_method",
+    "check_distinct",
+    "run_identity",
     "file_name",
     "task_name",
 ]
@@ -219,8 +221,31 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
         )
     if not runs:
         raise ValueError(f"no finished runs under {root} (a run directory holds config.json, eval.csv, summary.json)")
+    check_distinct(runs)
     method_labels(runs)
     return runs
+
+
+def run_identity(config: dict[str, Any]) -> str:
+    """What makes a run itself: its task, seed and every setting that changes what is learned (a
+    baseline's NECSA settings aside), as canonical JSON. Where it ran, how often it was evaluated
+    or checkpointed and its library versions are not part of it."""
+    necsa = config.get("necsa", True)
+    ignored = (NOT_METHOD - {"env", "seed"}) | {"necsa_core", "versions"} | (set() if necsa else NECSA_ONLY_SET)
+    return json.dumps({k: v for k, v in config.items() if k not in ignored}, sort_keys=True)
+
+
+def check_distinct(runs: list[Run]) -> None:
+    """Refuse two run directories that hold the same run (a copy, a backup folder): the report would
+    count it as two seeds. The error names both directories."""
+    seen: dict[str, Path] = {}
+    for r in runs:
+        first = seen.setdefault(run_identity(r.config), r.path)
+        if first != r.path:
+            raise ValueError(
+                f"{first} and {r.path} hold the same run ({r.env}, {kind_of(r.config)}, seed {r.seed}, the same "
+                "settings): a report would count it twice; move one of them out of the directory reported on"
+            )
 
 
 def _recorded_visits(path: Path) -> list[float] | None:
