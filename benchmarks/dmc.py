@@ -1,13 +1,17 @@
 """NECSA-DrQ-v2 against DrQ-v2 on DMControl from pixels (issue 11), through `necsa sweep` and `necsa report`.
 
-    python benchmarks/dmc.py --device cuda                       # the paper's 3 tasks, 500k frames, 5 seeds
+    python benchmarks/dmc.py --device cuda                       # the paper's 3 tasks, 500k frames, 5 seeds,
+                                                                 # both exploration schedules
     python benchmarks/dmc.py --learning-check --frames 7000      # cartpole-balance, 1 seed each, side by side
     python benchmarks/dmc.py --learning-check --frames 14000 --batch-size 64   # more updates in the hour
     python benchmarks/dmc.py --render-fps                        # 84x84 frames per second, exact and fast
 
 The paper's tasks are cartpole-balance, hopper-stand and walker-walk; every run is DrQ-v2 with the
-authors' settings (``necsa train --algo drqv2``: 4000 seed frames, batch 256, an update every 4
-frames), NECSA on and off with the same seeds, evaluated every 10k frames over 10 episodes. Runs
+authors' settings (``necsa train --algo drqv2``: 4000 seed frames, an update every 4 frames, DrQ-v2's
+per-task n-step and batch), NECSA on and off with the same seeds, under both exploration schedules
+(``--schedules``: ``official``, DrQ-v2's own, and ``fork``, the NECSA fork's that the paper's
+baseline ran), evaluated every 10k frames over 10 episodes. NECSA uses the DMControl ``authors``
+preset (the fork's U(-1, 1) projection with signed-column-sum bounds). Runs
 are ordinary run directories under ``--out`` (default ``benchmarks/results/runs/dmc``; the learning
 check uses ``benchmarks/results/runs/dmc_check``): running again skips finished runs and resumes the
 rest. On this project's 2-core CPU machine an update of batch 256 takes 2.5-5 s, so DrQ-v2 runs at
@@ -55,6 +59,8 @@ def main() -> int:
     p.add_argument("--seeds", default="0-4")
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--schedules", nargs="+", default=["official", "fork"], choices=["official", "fork"],
+                   help="DrQ-v2 exploration schedules to cross (the learning check uses official only)")  # fmt: skip
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", help="runs directory (default benchmarks/results/runs/dmc or .../dmc_check)")
     p.add_argument("--report", help="report directory (default benchmarks/results/dmc or .../dmc_check)")
@@ -74,7 +80,8 @@ def main() -> int:
     failed = necsa("sweep", "--env", *envs, "--algo", "drqv2", "--necsa", "on", "off", "--seeds", seeds,
                    "--steps", str(args.frames), "--eval-every", str(args.eval_every), "--device", args.device,
                    "--out", out, "--workers", str(args.workers),
-                   *(["--set", f"batch_size={args.batch_size}"] if args.batch_size else []))  # fmt: skip
+                   *(["--set", f"batch_size={args.batch_size}"] if args.batch_size else []),
+                   *([] if args.learning_check else ["--set", "schedule=" + ",".join(args.schedules)]))  # fmt: skip
     failed |= necsa("report", out, "--out", report, "--normalize", "runs")
     return 1 if failed else 0
 

@@ -10,7 +10,8 @@ import numpy as np
 
 from necsa import __version__
 from necsa.core import Necsa
-from necsa.core.necsa import BASELINES, FORMS
+from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
+from necsa.experiments.presets import DRQV2_SCHEDULES
 from necsa.experiments.train import ALGOS, DEVICES, MEASURES, MODES, REVISIONS
 
 
@@ -241,6 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="D|auto",
         help="project x to D dimensions first; auto: choose on the random warm-up (SPEC 12)",
     )
+    t.add_argument(
+        "--projection-rule",
+        dest="projection_rule",
+        choices=PROJECTION_RULES,
+        help="how a fixed projection is drawn and bounded (SPEC 2): gaussian (the paper), uniform (the DrQ-v2 fork; "
+        "the DMControl authors preset's)",
+    )
     t.add_argument("--target-hit-rate", dest="target_hit_rate", type=float, help="auto: the hit rate aimed for (0.2)")
     t.add_argument(
         "--calibration-steps",
@@ -282,6 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
         dest="exploration_steps",
         type=int,
         help="DQN: epsilon 1 -> 0.05 over (min(1M, steps/10))",
+    )
+    t.add_argument(
+        "--schedule",
+        choices=list(DRQV2_SCHEDULES),
+        help="DrQ-v2's exploration schedule: official (DrQ-v2's per task, default) or fork (the NECSA fork's: "
+        "std 1 -> 0.1 over 1M frames on every task, 500k-frame budget)",
     )
     t.add_argument("--batch-size", dest="batch_size", type=int)
     t.add_argument("--buffer-size", dest="buffer_size", type=int)

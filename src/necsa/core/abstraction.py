@@ -12,7 +12,19 @@ import numpy as np
 
 from necsa.core.hashing import mix64
 
-__all__ = ["GridAbstraction", "truncated_gaussian_projection", "projected_bounds"]
+__all__ = [
+    "PROJECTION_RULES",
+    "GridAbstraction",
+    "corner_bounds",
+    "projected_bounds",
+    "truncated_gaussian_projection",
+    "uniform_projection",
+]
+
+# how a projection matrix is drawn and its gridded range bounded (SPEC 2): "gaussian", the paper's truncated
+# Gaussian with interval-arithmetic bounds; "uniform", the authors' DrQ-v2 fork: U(-1, 1) with the bounds
+# spanned by the images of the two corners low and high (signed column sums for a box [-1, 1]^D)
+PROJECTION_RULES = ("gaussian", "uniform")
 
 
 def truncated_gaussian_projection(in_dim: int, out_dim: int, seed: int) -> np.ndarray:
@@ -30,6 +42,21 @@ def truncated_gaussian_projection(in_dim: int, out_dim: int, seed: int) -> np.nd
     return p
 
 
+def uniform_projection(in_dim: int, out_dim: int, seed: int) -> np.ndarray:
+    """The authors' DrQ-v2 fork's projection: entries U(-1, 1), unnormalised, from ``default_rng(seed)``
+    (the fork draws them from numpy's global generator; same distribution, another stream)."""
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, (in_dim, out_dim))
+
+
+def corner_bounds(low: np.ndarray, high: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fork's bounds of ``x @ p``: per projected dimension, the range spanned by the images of the two
+    corners ``low @ p`` and ``high @ p``. For ``x`` in ``[-1, 1]^D`` that is ``+-|sum_j p_jk|``, far
+    narrower than the true range (interval arithmetic, :func:`projected_bounds`); projected values
+    outside it fall in the edge cells."""
+    a, b = low @ p, high @ p
+    return np.minimum(a, b), np.maximum(a, b)
+
+
 def projected_bounds(low: np.ndarray, high: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact bounds of ``x @ p`` for ``low <= x <= high``, by interval arithmetic (correct for any sign)."""
     a = low[:, None] * p
@@ -44,8 +71,11 @@ class GridAbstraction:
     :param high: per-dimension upper bounds of ``x``, shape ``(D,)``; ``high > low`` everywhere.
     :param grid: number of equal intervals ``N`` per dimension (``>= 2``).
     :param projection_dim: if given, ``x`` is first projected to this many dimensions by a fixed
-        truncated-Gaussian matrix drawn from ``seed``; bounds are projected by interval arithmetic.
+        random matrix drawn from ``seed`` and bounded by ``projection_rule``.
     :param seed: seed of the projection matrix.
+    :param projection_rule: ``"gaussian"`` (truncated-Gaussian entries, bounds by interval arithmetic:
+        the paper) or ``"uniform"`` (U(-1, 1) entries, bounds spanned by the corners' images: the
+        authors' DrQ-v2 fork), see :data:`PROJECTION_RULES` and SPEC 2.
     :param projection: an explicit projection matrix ``(D, projection_dim)`` (used when loading a
         saved core, so that the round trip does not depend on the random generator's stream).
     :param grid_bounds: explicit bounds ``(low, high)`` of the gridded vectors (after any projection),
@@ -67,7 +97,11 @@ class GridAbstraction:
         seed: int = 0,
         projection: np.ndarray | None = None,
         grid_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+        projection_rule: str = "gaussian",
     ) -> None:
+        if projection_rule not in PROJECTION_RULES:
+            raise ValueError(f"projection_rule must be one of {', '.join(PROJECTION_RULES)}, got {projection_rule!r}")
+        self.projection_rule = projection_rule
         self.low = np.asarray(low, dtype=np.float64).copy()
         self.high = np.asarray(high, dtype=np.float64).copy()
         self.in_dim = int(self.low.shape[0])
@@ -78,14 +112,16 @@ class GridAbstraction:
             z_low, z_high = self.low, self.high
         else:
             if projection is None:
-                projection = truncated_gaussian_projection(self.in_dim, projection_dim, seed)
+                draw = uniform_projection if projection_rule == "uniform" else truncated_gaussian_projection
+                projection = draw(self.in_dim, projection_dim, seed)
             self.projection = np.ascontiguousarray(projection, dtype=np.float64)
             if self.projection.shape != (self.in_dim, projection_dim):
                 shape = (self.in_dim, projection_dim)
                 raise ValueError(f"the projection matrix has shape {self.projection.shape}, expected {shape}")
             if not np.isfinite(self.projection).all():
                 raise ValueError("the projection matrix holds non-finite values")
-            z_low, z_high = projected_bounds(self.low, self.high, self.projection)
+            bounds = corner_bounds if projection_rule == "uniform" else projected_bounds
+            z_low, z_high = bounds(self.low, self.high, self.projection)
         if grid_bounds is not None:
             z_low, z_high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in grid_bounds)
             if z_low.shape != z_high.shape or z_low.shape[0] != (projection_dim or self.in_dim):

@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from necsa.core.abstraction import GridAbstraction
+from necsa.core.abstraction import PROJECTION_RULES, GridAbstraction
 from necsa.core.calibration import Calibration, abstraction_for, calibrate
 from necsa.core.hashing import pattern_keys
 from necsa.core.memory import EpisodicMemory, MemoryState, TableState
 from necsa.io import atomic_savez
 
-__all__ = ["Necsa", "NecsaConfig", "Revision", "FORMAT_VERSION", "BASELINES", "FORMS"]
+__all__ = ["Necsa", "NecsaConfig", "Revision", "FORMAT_VERSION", "BASELINES", "FORMS", "PROJECTION_RULES"]
 
 BASELINES = ("all", "behaviour", "episode")  # SPEC 10.3
 FORMS = ("additive", "potential")  # SPEC 10.5
@@ -26,8 +26,9 @@ FORMS = ("additive", "potential")  # SPEC 10.5
 # be loaded into a core that differs in them)
 _REVISION_ONLY = ("epsilon", "baseline", "baseline_rate", "form", "gamma")
 
-FORMAT_VERSION = 2  # 2: settings of SPEC 8-10 in the config; version 1 files load with their defaults
-_READABLE_VERSIONS = (1, 2)
+# 2: settings of SPEC 8-10 in the config; 3: projection_rule. Earlier versions load with the defaults
+FORMAT_VERSION = 3
+_READABLE_VERSIONS = (1, 2, 3)
 _FORMAT_NAME = "necsa-core"
 
 
@@ -150,6 +151,10 @@ class NecsaConfig:
         ``"auto"``: choose the projection and its bounds on the first ``calibration_steps`` steps
         so that patterns recur at ``target_hit_rate`` (SPEC section 12).
     :param seed: seed of the projection matrix.
+    :param projection_rule: how a fixed ``projection_dim`` projection is drawn and bounded (SPEC 2):
+        ``"gaussian"`` (the paper: truncated-Gaussian entries, interval-arithmetic bounds) or
+        ``"uniform"`` (the authors' DrQ-v2 fork: U(-1, 1) entries, the bounds spanned by the images of
+        ``low`` and ``high``, about 7x narrower per dimension for 50 features in [-1, 1]).
     :param target_hit_rate: the cross-episode hit rate the ``auto`` calibration aims for, in ``(0, 1]``.
     :param calibration_steps: steps kept for the ``auto`` calibration (every delta is 0 until then).
     :param score_range: ``None`` (the paper: ``G_min``/``G_max`` are the smallest and largest
@@ -187,6 +192,7 @@ class NecsaConfig:
     backoff: bool = False
     prior: float = 0.0
     capacity: int | None = None
+    projection_rule: str = "gaussian"
     dim: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -224,6 +230,15 @@ class NecsaConfig:
             raise ValueError(
                 f"projection_dim must be None or an integer >= 1 and at most the {low.shape[0]} dimensions of x "
                 f"(a projection reduces them), got {pd!r}"
+            )
+        if self.projection_rule not in PROJECTION_RULES:
+            raise ValueError(
+                f"projection_rule must be one of {', '.join(PROJECTION_RULES)}, got {self.projection_rule!r}"
+            )
+        if self.projection_rule != "gaussian" and (pd is None or pd == "auto"):
+            raise ValueError(
+                f"projection_rule={self.projection_rule!r} draws and bounds a fixed projection: give an integer "
+                f"projection_dim (got {pd!r}), or leave projection_rule at 'gaussian'"
             )
         target = _real("target_hit_rate", self.target_hit_rate)
         if not 0.0 < target <= 1.0:
@@ -362,6 +377,8 @@ class Necsa:
     :param baseline, baseline_rate, form, gamma, backoff, prior: the variants of SPEC section 10
         (keyword only; the defaults are the paper's method), see :class:`NecsaConfig`.
     :param capacity: bound the memory to this many patterns, least recently updated evicted (SPEC 11).
+    :param projection_rule: ``"gaussian"`` (the paper) or ``"uniform"`` (the authors' DrQ-v2 fork): how
+        a fixed projection is drawn and bounded, see :class:`NecsaConfig` and SPEC 2.
 
     A core is single-threaded: feed it from one thread (or serialise the calls). Its methods that
     read or change the memory (``process``, ``revise``, ``add``, ``deltas``, ``save``,
@@ -389,6 +406,7 @@ class Necsa:
         backoff: bool = False,
         prior: float = 0.0,
         capacity: int | None = None,
+        projection_rule: str = "gaussian",
         _projection: np.ndarray | None = None,
     ) -> None:
         self.config = NecsaConfig(
@@ -409,6 +427,7 @@ class Necsa:
             backoff=backoff,
             prior=prior,
             capacity=capacity,
+            projection_rule=projection_rule,
         )
         c = self.config
         self._guard = _OneThread()
@@ -419,7 +438,13 @@ class Necsa:
             self._calibration_data = []
         else:
             self.abstraction = GridAbstraction(
-                np.asarray(c.low), np.asarray(c.high), c.grid, c.projection_dim, c.seed, projection=_projection
+                np.asarray(c.low),
+                np.asarray(c.high),
+                c.grid,
+                c.projection_dim,
+                c.seed,
+                projection=_projection,
+                projection_rule=c.projection_rule,
             )
         self.memory = EpisodicMemory(c.score_range, c.prior, tables=c.order if c.backoff else 1, capacity=c.capacity)
 

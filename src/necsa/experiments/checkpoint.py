@@ -41,6 +41,8 @@ __all__ = [
     "latest_checkpoint",
     "set_env_state",
     "set_global_rng_state",
+    "set_torch_rng_state",
+    "torch_rng_state",
     "write_checkpoint_dir",
 ]
 
@@ -162,6 +164,26 @@ def set_global_rng_state(state: dict[str, Any]) -> None:
     np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))  # noqa: NPY002
     v, internal, g = state["python"]
     random.setstate((v, tuple(internal), g))
+
+
+def torch_rng_state(device) -> dict[str, Any]:
+    """torch's generator states for a checkpoint: the CPU generator's, and on a CUDA ``device`` every
+    CUDA device's (``cuda_rng``), so that a run on a GPU resumes with the same random draws."""
+    import torch
+
+    out: dict[str, Any] = {"torch_rng": torch.get_rng_state()}
+    if getattr(device, "type", device) == "cuda":
+        out["cuda_rng"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def set_torch_rng_state(blob: dict[str, Any], device) -> None:
+    """Restore :func:`torch_rng_state` (the CUDA states only where the run is on CUDA again)."""
+    import torch
+
+    torch.set_rng_state(blob["torch_rng"])
+    if "cuda_rng" in blob and getattr(device, "type", device) == "cuda":
+        torch.cuda.set_rng_state_all(blob["cuda_rng"])
 
 
 # ----------------------------------------------------------------------------------------- files

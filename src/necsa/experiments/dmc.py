@@ -27,7 +27,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DMCPixels", "make_dmc_env", "dmc_state", "set_dmc_state", "parse_dmc_id", "FRAMES", "ACTION_REPEAT"]
+__all__ = [
+    "ACTION_REPEAT",
+    "FRAMES",
+    "DMCPixels",
+    "check_dmc_id",
+    "dmc_state",
+    "make_dmc_env",
+    "parse_dmc_id",
+    "set_dmc_state",
+]
 
 FRAMES, ACTION_REPEAT, SIZE = 3, 2, 84
 FAST_RENDER = {"shadow": False, "reflection": False}
@@ -42,6 +51,19 @@ def parse_dmc_id(env_id: str) -> tuple[str, str]:
         )
     domain, task = name[: -len("-v0")].split("-", 1)
     return domain, task.replace("-", "_")
+
+
+def check_dmc_id(env_id: str) -> None:
+    """Raise a ValueError naming known tasks unless ``env_id`` names a DMControl suite task."""
+    domain, task = parse_dmc_id(env_id)
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless (importing the suite picks a renderer)
+    try:
+        from dm_control import suite
+    except ImportError:
+        raise ValueError(f"{env_id} needs dm-control: pip install 'necsa[dmc]'") from None
+    if (domain, task) not in suite.ALL_TASKS:
+        known = ", ".join(f"dm_control/{d}-{t.replace('_', '-')}-v0" for d, t in suite.ALL_TASKS[:8])
+        raise ValueError(f"unknown DMControl task {domain}-{task} (known, for example: {known}, ...)")
 
 
 def _gymnasium():
@@ -60,9 +82,7 @@ class DMCPixels(_gymnasium().Env):
         from dm_control import suite
 
         gym = _gymnasium()
-        if (domain, task) not in suite.ALL_TASKS:
-            known = ", ".join(f"dm_control/{d}-{t.replace('_', '-')}-v0" for d, t in suite.ALL_TASKS[:8])
-            raise ValueError(f"unknown DMControl task {domain}-{task} (known, for example: {known}, ...)")
+        check_dmc_id(f"dm_control/{domain}-{task.replace('_', '-')}-v0")
         if render not in ("fast", "exact"):
             raise ValueError(f"render must be fast or exact, got {render!r}")
         self._env = suite.load(domain, task, task_kwargs={"random": 0})

@@ -15,10 +15,11 @@ the actor maximises ``min(Q1, Q2)`` on detached features; the critic target move
 lr 1e-4 for all three. Exploration std decays linearly from 1.0 to 0.1 over ``exploration_steps``
 frames. Evaluation uses the mean action.
 
-NECSA (SPEC 1, 8): when an episode ends, the actor trunk's 50 features (LayerNorm + Tanh, in
-[-1, 1]) of the episode's observations are computed in batched forward passes (no augmentation),
-and the core (projection to 24, grid 5, m = 3, epsilon 1.0 by the presets) revises the episode's
-stored rewards in place.
+NECSA (SPEC 1, 8): at every step the actor trunk's 50 features (LayerNorm + Tanh, in [-1, 1]) of
+the observation are kept as the agent acts (no augmentation; the network of that moment, which
+changes about 250 times within an episode), as the authors' fork takes them; when the episode ends
+the core (by the presets: the fork's U(-1, 1) projection to 24 with signed-column-sum bounds, grid
+5, m = 3, epsilon 1.0) revises the episode's stored rewards in place.
 
 A checkpoint holds the networks, optimizers, the filled part of the buffer, both envs' physics
 (``mj_getState``), task RNGs and frame stacks, and the torch and sampling RNG states: a killed run
@@ -37,6 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from necsa.adapters.record import EpisodeRecord
+from necsa.experiments.checkpoint import set_torch_rng_state, torch_rng_state
 from necsa.experiments.dmc import ACTION_REPEAT, FRAMES, dmc_state, make_dmc_env, set_dmc_state
 from necsa.io import atomic_write, synced_write
 
@@ -104,7 +106,11 @@ class Actor(nn.Module):
         self.apply(_init)
 
     def forward(self, h: torch.Tensor, std: float) -> TruncatedNormal:
-        mu = torch.tanh(self.policy(self.trunk(h)))
+        return self.dist(self.trunk(h), std)
+
+    def dist(self, features: torch.Tensor, std: float) -> TruncatedNormal:
+        """The action distribution from the trunk's features (what NECSA abstracts)."""
+        mu = torch.tanh(self.policy(features))
         return TruncatedNormal(mu, torch.ones_like(mu) * std)
 
 
@@ -283,6 +289,7 @@ class DrQv2Backbone:
         self.step = 0
         self.obs: np.ndarray | None = None
         self.episode_return, self.episode_length = 0.0, 0
+        self.episode_features: list[np.ndarray] = []  # the open episode's act-time features (NECSA)
         self.eval_env.reset(seed=config.seed + 10_000)
 
     # ------------------------------------------------------------------ acting and learning
@@ -295,7 +302,10 @@ class DrQv2Backbone:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool) -> np.ndarray:
-        dist = self.actor(self.encoder(self._tensor(obs[None])), self.std())
+        features = self.actor.trunk(self.encoder(self._tensor(obs[None])))
+        if explore and self.core is not None:  # NECSA abstracts each step's features as the agent acts
+            self.episode_features.append(features[0].cpu().numpy().astype(np.float64))
+        dist = self.actor.dist(features, self.std())
         if not explore:
             action = dist.mean
         else:
@@ -342,7 +352,11 @@ class DrQv2Backbone:
         buf = self.buffer
         if self.core is not None:
             slots = buf.episode_slots()
-            rev = self.core.process(self.features(buf.stacks(slots)), buf.raw_reward[slots].astype(np.float64))
+            x = self.episode_features
+            if len(x) < len(slots):  # resumed from a checkpoint that did not keep them: the first steps now
+                x = [*self.features(buf.stacks(slots[: len(slots) - len(x)])), *x]
+            rev = self.core.process(np.stack(x), buf.raw_reward[slots].astype(np.float64))
+            self.episode_features = []
             buf.reward[slots] = rev.revised
             run.episode(dict(EpisodeRecord.of(rev, self.core, env=0, added=0).to_dict(), step=self.step))
         else:
@@ -393,7 +407,7 @@ class DrQv2Backbone:
     def save(self, directory: Path) -> None:
         blob = {f"net/{k}": m.state_dict() for k, m in self._modules().items()}
         blob.update({f"opt/{k}": o.state_dict() for k, o in self.opts.items()})
-        blob["torch_rng"] = torch.get_rng_state()
+        blob.update(torch_rng_state(self.device))
         synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
         values, arrays = self.buffer.state()
         env_values, env_arrays = dmc_state(self.env)
@@ -401,6 +415,8 @@ class DrQv2Backbone:
         arrays.update({f"env/{k}": v for k, v in env_arrays.items()})
         arrays.update({f"eval_env/{k}": v for k, v in eval_arrays.items()})
         arrays["obs"] = self.obs
+        if self.core is not None:
+            arrays["episode_features"] = np.array(self.episode_features, dtype=np.float64).reshape(-1, FEATURE_DIM)
         synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
         if self.core is not None:
             self.core.save(directory / "necsa_memory.npz")
@@ -431,7 +447,8 @@ class DrQv2Backbone:
         self.obs = arrays["obs"]
         if self.core is not None:
             self.core.load_memory(directory / "necsa_memory.npz")
+            self.episode_features = list(arrays.get("episode_features", np.zeros((0, FEATURE_DIM))))
         self.episode_return, self.episode_length = state["episode"]
         self.rng.bit_generator.state = state["sample_rng"]
-        torch.set_rng_state(blob["torch_rng"])
+        set_torch_rng_state(blob, self.device)
         self.step = state["step"]

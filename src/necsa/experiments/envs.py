@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from necsa.experiments.atari import is_atari, make_atari_env
 
-__all__ = ["check_vector_spaces", "is_atari", "is_dmc", "make_env"]
+__all__ = ["check_env_id", "check_vector_spaces", "is_atari", "is_dmc", "make_env"]
 
 
 def is_dmc(env_id: str) -> bool:
@@ -45,3 +45,25 @@ def check_vector_spaces(env, env_id: str, algo: str) -> None:
             f"{env_id} has {type(act).__name__} actions ({act}); --algo {algo} needs continuous actions "
             "(a Box action space), such as the MuJoCo tasks' (Atari games: --algo dqn or rainbow)"
         )
+
+
+def check_env_id(env_id: str) -> None:
+    """Raise a ValueError naming the fix if an Atari or DMControl id names no task (without making the
+    env: a sweep's ``--dry-run`` checks every id this way before any run starts). Other ids are checked
+    by making their env."""
+    if is_atari(env_id):
+        import ale_py
+        import gymnasium as gym
+
+        from necsa.experiments.atari import ATARI_GAMES
+
+        gym.register_envs(ale_py)
+        try:
+            gym.spec(env_id)
+        except gym.error.Error as e:
+            games = ", ".join(f"ALE/{g}-v5" for g in ATARI_GAMES)
+            raise ValueError(f"unknown Atari game {env_id!r} ({e}); the paper's games: {games}") from None
+    elif is_dmc(env_id):
+        from necsa.experiments.dmc import check_dmc_id
+
+        check_dmc_id(env_id)

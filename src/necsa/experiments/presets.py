@@ -12,7 +12,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["DMC_TASKS", "TaskPreset", "PRESETS", "get_preset"]
+__all__ = [
+    "DMC_TASKS",
+    "DRQV2_DIFFICULTY",
+    "DRQV2_SCHEDULES",
+    "PRESETS",
+    "TaskPreset",
+    "drqv2_settings",
+    "get_preset",
+]
 
 
 @dataclass(frozen=True)
@@ -26,6 +34,8 @@ class TaskPreset:
     # initial return range of the scores (SPEC 8): the authors' code starts at [0, 1000] for MuJoCo and
     # [0, 1] for Atari and only widens it; None (the paper's text) normalises by the returns seen
     score_range: tuple[float, float] | None = None
+    # how the projection is drawn and bounded (SPEC 2): the paper's "gaussian", or the DrQ-v2 fork's "uniform"
+    projection_rule: str = "gaussian"
 
     def epsilon_for(self, order: int) -> float:
         return self.epsilon[min(order, 3) - 1]
@@ -121,16 +131,57 @@ for _game in ("Alien", "Breakout", "Enduro", "MsPacman", "Qbert", "SpaceInvaders
 
 
 # DMControl from pixels with DrQ-v2 (SPEC 8): the paper's three tasks and four more of DrQ-v2's suite. The
-# actor trunk's 50 features in [-1, 1] are projected to 24 dimensions; the authors' DrQ-v2 code starts the
-# score range at [0, 1] and widens it; the paper's text gives no other values for these tasks
+# actor trunk's 50 features in [-1, 1] are projected to 24 dimensions; the authors' DrQ-v2 fork
+# (lizhuo-1994/drqv2_necsa, abstracter.py) draws the projection from U(-1, 1) and bounds it by the signed
+# column sums (projection_rule "uniform", SPEC 2), starts the score range at [0, 1] and widens it; the
+# paper's text gives no values for these tasks, so the `paper` preset keeps the paper's Gaussian projection
+# with interval bounds and the range seen
 DMC_TASKS = ("cartpole-balance", "hopper-stand", "walker-walk",  # the paper's
              "cartpole-swingup", "cheetah-run", "finger-spin", "reacher-easy")  # fmt: skip
-_DMC = "authors' DrQ-v2 code: m = 3, grid 5, 50 -> 24, bounds [-1, 1], epsilon 1.0 (SPEC 8)"
+_DMC = "authors' DrQ-v2 fork: m = 3, grid 5, 50 -> 24 by U(-1, 1), signed-column-sum bounds, epsilon 1.0 (SPEC 8)"
+_DMC_PAPER = "m = 3, grid 5, 50 -> 24 (the paper's Gaussian, interval bounds), epsilon 1.0, the range seen (SPEC 8)"
 for _task in DMC_TASKS:
     PRESETS[f"dm_control/{_task}-v0"] = {
-        "authors": TaskPreset(5, 1.0, 24, (1.0, 1.0, 1.0), _DMC, score_range=(0.0, 1.0)),
-        "paper": TaskPreset(5, 1.0, 24, (1.0, 1.0, 1.0), _DMC + "; the range seen"),
+        "authors": TaskPreset(5, 1.0, 24, (1.0, 1.0, 1.0), _DMC, score_range=(0.0, 1.0), projection_rule="uniform"),
+        "paper": TaskPreset(5, 1.0, 24, (1.0, 1.0, 1.0), _DMC_PAPER),
     }
+
+# DrQ-v2's own per-task settings (facebookresearch/drqv2 at c0c650b, cfgs/task/*.yaml; the NECSA fork keeps
+# them): each task's difficulty sets its exploration schedule and budget; walker tasks use n-step 1 and
+# batch 512, humanoid lr 8e-5. Counted in frames (action repeat 2: their agent steps x 2).
+DRQV2_DIFFICULTY = {
+    **dict.fromkeys(("cartpole-balance", "cartpole-balance-sparse", "cartpole-swingup", "cartpole-swingup-sparse",
+                     "cup-catch", "finger-spin", "hopper-stand", "pendulum-swingup", "walker-stand",
+                     "walker-walk"), "easy"),
+    **dict.fromkeys(("acrobot-swingup", "cheetah-run", "finger-turn-easy", "finger-turn-hard", "hopper-hop",
+                     "quadruped-run", "quadruped-walk", "reacher-easy", "reacher-hard", "walker-run"), "medium"),
+    **dict.fromkeys(("humanoid-stand", "humanoid-walk", "humanoid-run"), "hard"),
+}  # fmt: skip
+# schedule -> difficulty -> (frames over which the exploration std falls linearly 1.0 -> 0.1, the frame budget).
+# "official": DrQ-v2's easy linear(1.0,0.1,100000), medium 500000, hard 2000000 agent steps and 1.1M / 3.1M /
+# 30.1M frames; "fork": the NECSA fork's linear(1.0,0.1,500000) and 500k frames on every task (its std is
+# still 0.55 at the end), which the paper's DrQ-v2 baseline ran with
+DRQV2_SCHEDULES = {
+    "official": {"easy": (200_000, 1_100_000), "medium": (1_000_000, 3_100_000), "hard": (4_000_000, 30_100_000)},
+    "fork": dict.fromkeys(("easy", "medium", "hard"), (1_000_000, 500_000)),
+}
+
+
+def drqv2_settings(env_id: str, schedule: str) -> dict:
+    """DrQ-v2's per-task backbone settings for a ``dm_control/<domain>-<task>-v0`` id under a schedule:
+    ``exploration_steps`` (frames), the schedule's ``budget`` (frames) and the task's overrides
+    (walker: ``n_steps`` 1, ``batch_size`` 512; humanoid: ``learning_rate`` 8e-5). A task outside
+    DrQ-v2's suite counts as easy."""
+    if schedule not in DRQV2_SCHEDULES:
+        raise ValueError(f"--schedule must be one of {', '.join(DRQV2_SCHEDULES)}, got {schedule!r}")
+    task = env_id.removeprefix("dm_control/").removesuffix("-v0")
+    explore, budget = DRQV2_SCHEDULES[schedule][DRQV2_DIFFICULTY.get(task, "easy")]
+    out: dict = {"exploration_steps": explore, "budget": budget}
+    if task.startswith("walker-"):
+        out.update(n_steps=1, batch_size=512)
+    if task.startswith("humanoid-"):
+        out.update(learning_rate=8e-5)
+    return out
 
 
 def get_preset(env_id: str, preset: str = "authors") -> TaskPreset | None:

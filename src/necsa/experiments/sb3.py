@@ -38,6 +38,8 @@ from necsa.experiments.checkpoint import (
     global_rng_state,
     set_env_state,
     set_global_rng_state,
+    set_torch_rng_state,
+    torch_rng_state,
 )
 from necsa.experiments.envs import is_atari, make_env
 from necsa.experiments.run import EVAL_EPSILON
@@ -253,7 +255,7 @@ class SB3Backbone:
         import torch
 
         model = self.model
-        blob = {"policy": model.policy.state_dict(), "torch_rng": torch.get_rng_state()}
+        blob = {"policy": model.policy.state_dict(), **torch_rng_state(model.device)}
         blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
         synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
         buf = model.replay_buffer
@@ -322,5 +324,5 @@ class SB3Backbone:
         set_env_state(self.eval_env, state["eval_env"], eval_arrays)
         set_global_rng_state(state["rng"])
         model.action_space.np_random.bit_generator.state = state["action_space_rng"]
-        torch.set_rng_state(blob["torch_rng"])
+        set_torch_rng_state(blob, self.model.device)
         self._resumed = True

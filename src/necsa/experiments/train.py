@@ -26,10 +26,10 @@ import numpy as np
 
 from necsa import Necsa
 from necsa.adapters.features import HIDDEN_FEATURES
-from necsa.core.necsa import BASELINES, FORMS
+from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments.envs import check_vector_spaces, is_atari, is_dmc, make_env
 from necsa.experiments.lock import run_lock
-from necsa.experiments.presets import get_preset
+from necsa.experiments.presets import drqv2_settings, get_preset
 from necsa.experiments.run import BOOKKEEPING, RESUME_OVERRIDES
 
 __all__ = [
@@ -74,7 +74,8 @@ PIXEL_ALGOS = {"dqn": "Atari", "rainbow": "Atari", "drqv2": "DMControl"}  # the 
 # TrainConfig settings that only a NECSA run has: a sweep does not cross them for the baselines, and a
 # report does not tell baseline runs apart by them
 NECSA_ONLY = (
-    "preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "bounds", "measure", "score_range",
+    "preset", "grid", "order", "epsilon", "mode", "revision", "projection_dim", "projection_rule", "bounds", "measure",
+    "score_range",
     "baseline", "baseline_rate", "form", "backoff", "prior", "target_hit_rate", "calibration_steps",
     "memory_capacity",
 )  # fmt: skip
@@ -98,10 +99,10 @@ BACKBONE_DEFAULTS: dict[str, dict] = {
     # 4 frames (their update_every_steps: 2 counts agent steps), n-step 3, lr 1e-4, batch 256, tau 0.01;
     # the buffer holds 250k agent steps (500k frames: the paper's budget) as single 84x84 frames, 5.3 GB
     # when full; exploration std 1 -> 0.1 over 200k frames (their "easy" tasks; 1M for cheetah-run)
+    # (per task, presets.drqv2_settings: walker n-step 1 and batch 512, the schedule of its difficulty)
     "drqv2": dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000, train_freq=4,
                   n_steps=3, mode="hidden", tau=0.01),
 }  # fmt: skip
-DRQV2_MEDIUM = ("cheetah-run",)  # DrQ-v2's "medium" tasks among the presets: a longer exploration schedule
 
 
 @dataclass
@@ -127,6 +128,7 @@ class TrainConfig:
     revision: Revision = "episode"
     measure: Measure = "returns"
     projection_dim: int | str | None = None  # an integer, "auto" (SPEC 12) or None (the preset's)
+    projection_rule: str | None = None  # SPEC 2: gaussian (the paper) or uniform (the DrQ-v2 fork); None: the preset's
     target_hit_rate: float = 0.2  # SPEC 12, with projection_dim "auto"
     calibration_steps: int | None = None  # SPEC 12; None: the backbone's random start steps
     bounds: float | None = None
@@ -148,6 +150,9 @@ class TrainConfig:
     n_steps: int | None = None  # n-step returns (DQN)
     target_update: int | None = None  # env steps between target network updates (DQN)
     exploration_steps: int | None = None  # DQN: epsilon 1 -> 0.05 over these steps; DrQ-v2: std 1 -> 0.1
+    schedule: str | None = (
+        None  # DrQ-v2: official (DrQ-v2's per-task schedules, the default) or fork (the NECSA fork's)
+    )
     gamma: float = 0.99
     tau: float | None = None  # target networks' update rate (0.005; DrQ-v2 0.01)
     exploration_noise: float = 0.1
@@ -163,14 +168,16 @@ class TrainConfig:
         if self.algo in ("dqn", "rainbow"):
             values["exploration_steps"] = min(1_000_000, max(1, self.steps // 10))
         if self.algo == "drqv2":
-            medium = any(self.env == f"dm_control/{t}-v0" for t in DRQV2_MEDIUM)
-            values["exploration_steps"] = 1_000_000 if medium else 200_000
+            values["schedule"] = self.schedule or "official"
+            task = drqv2_settings(self.env, values["schedule"])
+            task.pop("budget")
+            values.update(task)
         preset = get_preset(self.env, self.preset)
         values["order"] = preset.order if preset else 3
         if self.score_range is not None:  # one spelling per range, so that runs group and name alike
             sr = parse_score_range(self.score_range)
             values["score_range"] = "seen" if sr is None else f"{sr[0]:g},{sr[1]:g}"
-        keep = {k: v for k, v in values.items() if getattr(self, k) is None or k == "score_range"}
+        keep = {k: v for k, v in values.items() if getattr(self, k) is None or k in ("score_range", "schedule")}
         out = dataclasses.replace(self, **keep)
         if out.projection_dim == "auto" and out.calibration_steps is None:  # calibrate on the random warm-up
             if not out.learning_starts:
@@ -254,6 +261,14 @@ class TrainConfig:
                     )
         if self.measure == "q" and self.prior:
             raise ValueError("--prior shrinks towards the mean episode return: it cannot be used with --measure q")
+        if self.projection_rule is not None and self.projection_rule not in PROJECTION_RULES:
+            raise ValueError(
+                f"--projection-rule must be one of {', '.join(PROJECTION_RULES)}, got {self.projection_rule!r}"
+            )
+        if self.schedule is not None:
+            if self.algo != "drqv2":
+                raise ValueError(f"--schedule is DrQ-v2's exploration schedule: it does not apply to {self.algo}")
+            drqv2_settings(self.env, self.schedule)  # an unknown schedule fails here
         get_preset(self.env, self.preset)  # unknown preset names fail here
 
     def _check_types(self) -> None:
@@ -332,6 +347,9 @@ def build_core(config: TrainConfig, env) -> Necsa:
     grid = config.grid if config.grid is not None else (preset.grid if preset else 5)
     epsilon = config.epsilon if config.epsilon is not None else (preset.epsilon_for(config.order) if preset else 1.0)
     proj = config.projection_dim if config.projection_dim is not None else (preset.projection_dim if preset else None)
+    rule = config.projection_rule  # the preset's rule goes with a fixed projection (not with none, or auto)
+    if rule is None:
+        rule = preset.projection_rule if preset is not None and isinstance(proj, int) else "gaussian"
     if config.score_range is not None:
         score_range = parse_score_range(config.score_range)
     else:
@@ -340,7 +358,7 @@ def build_core(config: TrainConfig, env) -> Necsa:
                     score_range=score_range, baseline=config.baseline, baseline_rate=config.baseline_rate,
                     form=config.form, gamma=config.gamma, backoff=config.backoff, prior=config.prior,
                     target_hit_rate=config.target_hit_rate, capacity=config.memory_capacity,
-                    calibration_steps=config.calibration_steps or 10_000)  # fmt: skip
+                    calibration_steps=config.calibration_steps or 10_000, projection_rule=rule)  # fmt: skip
     if config.mode == "hidden" and config.algo == "drqv2":  # the actor trunk: 50 values in [-1, 1] (LayerNorm, Tanh)
         from necsa.experiments.drqv2 import FEATURE_DIM
 
