@@ -99,9 +99,7 @@ def parse_setting(item: str) -> tuple[str, list[Any]]:
     types = _field_types()
     if not sep or not values:
         raise ValueError(f"--set {item!r}: write --set NAME=V1,V2 (for example --set order=1,3)")
-    if name not in types or name in BOOKKEEPING or name == "env":
-        known = ", ".join(sorted(set(types) - set(BOOKKEEPING)))
-        raise ValueError(f"--set {item!r}: unknown setting {name!r}; known: {known}")
+    check_setting_name(name, f"--set {item!r}")
     return name, [_typed(name, types[name], v.strip()) for v in _split_values(name, values)]
 
 
@@ -197,10 +195,12 @@ def load_sweep_file(path: str | os.PathLike) -> dict[str, Any]:
         if key in spec and not isinstance(spec[key], dict):
             raise fail(key, f"a table ([{key}] with NAME = VALUE lines)")
     grid = {}
+    types = _field_types()
     for name, values in spec.get("set", {}).items():
         check_setting_name(name, f"{path}: [set] {name}")
         values = values if isinstance(values, list) else [values]
-        if not values or any(isinstance(v, dict | list) for v in values):
+        sizes = types[name].startswith("tuple")  # hidden_sizes: a list of layer-size lists
+        if not values or any(isinstance(v, dict) or (isinstance(v, list) and not sizes) for v in values):
             raise ValueError(f"{path}: [set] {name} = {spec['set'][name]!r}: give a value or a list of values")
         grid[name] = [tuple(v) if isinstance(v, list) else v for v in values]
     out["set"] = grid
@@ -217,6 +217,9 @@ def check_setting_name(name: str, where: str, fixed: bool = False) -> None:
     ``fixed``, give every run (``[fixed]``: also ``device``, ``threads``, ``quiet``); never env, algo,
     necsa, seed or out, which the sweep sets."""
     types = _field_types()
+    if name in ("algo", "necsa", "seed"):
+        key = "seeds" if name == "seed" else name
+        raise ValueError(f"{where}: use --{key} (or {key} in a sweep file) for that")
     barred = {"env", "algo", "necsa", "seed", "out"} | (set() if fixed else set(BOOKKEEPING))
     if name not in types or name in barred:
         known = ", ".join(sorted(set(types) - barred))
@@ -258,8 +261,6 @@ def expand(
     """
     grid = dict(grid or {})
     for k in list(grid):
-        if k in ("algo", "necsa", "seed"):
-            raise ValueError(f"--set {k}=...: use --{k}{'s' if k == 'seed' else ''} for that")
         check_setting_name(k, f"--set {k}")
     for k in fixed:
         check_setting_name(k, f"setting {k}", fixed=True)

@@ -47,7 +47,6 @@ __all__ = [
     "SWEEP_FILES",
     "TrainConfig",
     "build_core",
-    "config_from_record",
     "is_finished",
     "load_config",
     "parse_score_range",
@@ -98,8 +97,8 @@ BACKBONE_DEFAULTS: dict[str, dict] = {
     # DrQ-v2 (Yarats et al. 2021), counted in frames (action repeat 2): 4000 seed frames, an update every
     # 4 frames (their update_every_steps: 2 counts agent steps), n-step 3, lr 1e-4, batch 256, tau 0.01;
     # the buffer holds 250k agent steps (500k frames: the paper's budget) as single 84x84 frames, 5.3 GB
-    # when full; exploration std 1 -> 0.1 over 200k frames (their "easy" tasks; 1M for cheetah-run)
-    # (per task, presets.drqv2_settings: walker n-step 1 and batch 512, the schedule of its difficulty)
+    # when full; per task (presets.drqv2_settings) walker n-step 1 and batch 512, and the exploration std
+    # 1 -> 0.1 over the frames of the task's difficulty under the schedule (official: 200k frames on easy tasks)
     "drqv2": dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000, train_freq=4,
                   n_steps=3, mode="hidden", tau=0.01),
 }  # fmt: skip
@@ -150,9 +149,7 @@ class TrainConfig:
     n_steps: int | None = None  # n-step returns (DQN)
     target_update: int | None = None  # env steps between target network updates (DQN)
     exploration_steps: int | None = None  # DQN: epsilon 1 -> 0.05 over these steps; DrQ-v2: std 1 -> 0.1
-    schedule: str | None = (
-        None  # DrQ-v2: official (DrQ-v2's per-task schedules, the default) or fork (the NECSA fork's)
-    )
+    schedule: str | None = None  # DrQ-v2 exploration: official (DrQ-v2's per task; default) or fork
     gamma: float = 0.99
     tau: float | None = None  # target networks' update rate (0.005; DrQ-v2 0.01)
     exploration_noise: float = 0.1
@@ -402,12 +399,6 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
         raise ValueError(f"{path}: not a readable run config ({e})") from None
     if not isinstance(record, dict) or "env" not in record:
         raise ValueError(f"{path}: not a run config (no env)")
-    return config_from_record(record, path)
-
-
-def config_from_record(record: dict, where: str | os.PathLike) -> TrainConfig:
-    """The resolved :class:`TrainConfig` of a recorded settings dict (``config.json``, a checkpoint's
-    ``run.json``); settings this version does not know are ignored, bad values name ``where``."""
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     values = {k: v for k, v in record.items() if k in fields}
     hidden = values.get("hidden_sizes", (256, 256))
@@ -417,7 +408,7 @@ def config_from_record(record: dict, where: str | os.PathLike) -> TrainConfig:
     try:
         return TrainConfig(**values).resolved()
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: {e}") from None
+        raise ValueError(f"{path}: {e}") from None
 
 
 def is_finished(run_dir: str | os.PathLike) -> bool:
