@@ -20,7 +20,7 @@ a 200k-step run takes about an hour (60 env steps/s, BENCHMARKS.md); two run sid
 
 The report (``--report``, default ``benchmarks/results/atari``) is ``necsa report``'s (tables, curves
 with bands, IQM and P(NECSA-Rainbow > Rainbow) of the final return and of the mean over the curve,
-normalised by the runs' own random episodes and the baseline) plus, per game:
+normalised from the published random score to the Rainbow runs' final return) plus, per game:
 
 - ``curves_reference_GAME.png``: the seed-averaged learning curves with 95% bootstrap bands, the
   random score and data-efficient Rainbow's published 100k-step score (van Hasselt et al. 2019)
@@ -41,11 +41,9 @@ from pathlib import Path
 from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
 
 GAMES = ["Qbert", "MsPacman"]
-# Random and data-efficient Rainbow (100k agent steps) scores, van Hasselt et al. 2019, Table 1 (shared/ANCHORS.md)
-REFERENCE = {
-    "Qbert": {"random": 163.9, "DE-Rainbow 100k": 1152.9},
-    "MsPacman": {"random": 307.3, "DE-Rainbow 100k": 1203.8},
-}
+# Data-efficient Rainbow at 100k agent steps, van Hasselt et al. 2019, Table 1 (shared/ANCHORS.md); the random
+# scores are the report's (necsa.experiments.report.statistics.ATARI_RANDOM)
+DE_RAINBOW_100K = {"Qbert": 1152.9, "MsPacman": 1203.8, "Alien": 739.9, "Breakout": 1.9}
 DIAGNOSTICS = [
     ("hit_rate", "hit rate"),
     ("patterns", "patterns in memory"),
@@ -124,7 +122,7 @@ def write_atari_figures(runs_dir: Path, report_dir: Path, fifths: int = 5) -> No
     import pandas as pd
 
     from necsa.experiments.report.runs import by_method, load_runs
-    from necsa.experiments.report.statistics import bootstrap_band, common_curves
+    from necsa.experiments.report.statistics import ATARI_RANDOM, bootstrap_band, common_curves
 
     runs = load_runs(runs_dir)
     report_dir.mkdir(parents=True, exist_ok=True)
@@ -140,8 +138,10 @@ def write_atari_figures(runs_dir: Path, report_dir: Path, fifths: int = 5) -> No
             lo, hi = bootstrap_band(curves, reps=2000)
             line = ax.plot(steps, curves.mean(0), label=f"{method} ({len(curves)} seeds)")[0]
             ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2)
-        for (name, score), style in zip(REFERENCE.get(game, {}).items(), (":", "--"), strict=False):
-            ax.axhline(score, color="grey", linestyle=style, label=f"{name} ({score:g})")
+        refs = {"random": ATARI_RANDOM.get(game), "DE-Rainbow 100k": DE_RAINBOW_100K.get(game)}
+        for (name, score), style in zip(refs.items(), (":", "--"), strict=True):
+            if score is not None:
+                ax.axhline(score, color="grey", linestyle=style, label=f"{name} ({score:g})")
         ax.set(xlabel="env step", ylabel="game score (10 games, epsilon 0.005)", title=game)
         ax.legend(fontsize=8)
         fig.tight_layout()

@@ -92,3 +92,12 @@ def test_each_method_keeps_its_own_seeds():
     assert scores["NECSA-TD3"].shape == (2, 2)  # seeds 0 and 1, in order
     # final returns 6 and 6 1/3 (seeds 0 and 1) on the scale where TD3 seed 1's final return is 20
     np.testing.assert_allclose(scores["NECSA-TD3"][:, 0] / scores["TD3"][1, 0], [6.0 / 20.0, (6.0 + 1 / 3) / 20.0])
+
+
+def test_atari_scores_are_normalised_from_the_published_random_score():
+    """An Atari run's own random episodes are lives with clipped rewards: the zero is the game's random score."""
+    runs = [_run("ALE/Qbert-v5", s, necsa, [400.0, 500.0, 600.0], random_return=0.5)
+            for s in range(3) for necsa in (True, False)]  # fmt: skip
+    scores, tasks, refs = normalized_scores(runs, normalize="runs")
+    assert refs["ALE/Qbert-v5"] == {"random": 163.9, "reference": 500.0}
+    assert np.allclose(scores["TD3"], 1.0)  # (the helper labels the runs as TD3)

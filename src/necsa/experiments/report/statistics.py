@@ -35,6 +35,7 @@ from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, task_name
 
 __all__ = [
     "TD3_REFERENCE",
+    "ATARI_RANDOM",
     "ABLATION_KEYS",
     "stat",
     "common_curves",
@@ -64,6 +65,12 @@ TD3_REFERENCE = {
     "Humanoid": 5043.0,
     "Swimmer": 96.0,
 }
+
+
+# Random-policy game scores (Mnih et al. 2015; the data-efficient Rainbow paper's table, shared/ANCHORS.md):
+# the zero of Atari's normalised scores, since a run's own random episodes are lives with clipped rewards
+ATARI_RANDOM = {"Alien": 227.8, "Breakout": 1.7, "Enduro": 0.0, "MsPacman": 307.3, "Qbert": 163.9,
+                "SpaceInvaders": 148.0}  # fmt: skip
 
 
 ABLATION_KEYS = ("order", "mode", "grid", "epsilon", "revision", "algo", "measure", "projection_dim")
@@ -184,9 +191,9 @@ def normalized_scores(
         if not all((env, m) in groups for m in methods):
             refs[env] = {"skipped": "not every method has runs of this task"}
             continue
-        # Atari runs log lives with clipped rewards, not game scores: their random score is taken as 0
+        # Atari runs log lives with clipped rewards, not game scores: their zero is the published random score
         rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
-        random = float(np.mean(rnd)) if rnd else 0.0
+        random = ATARI_RANDOM.get(task_name(env), 0.0) if is_atari(env) else float(np.mean(rnd)) if rnd else 0.0
         if normalize == "anchors":
             ref = TD3_REFERENCE.get(task_name(env))
             why = "no TD3 reference return (use --normalize runs)"
