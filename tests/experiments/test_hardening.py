@@ -115,7 +115,8 @@ def test_disk_full_is_one_line_and_leaves_nothing_half_written(tmp_path, capsys,
     assert not list(out.rglob(f".{fragment}*")) and not list(out.rglob("*.tmp"))  # no leftovers
     if fragment != "model.pt":  # failed at the end: a checkpoint from step 300 or 600 is there
         assert (out / "checkpoints").is_dir()
-    assert not (out / "policy.pt").exists() or fragment not in ("policy.pt",)
+    if fragment == "policy.pt":
+        assert not (out / "policy.pt").exists()  # never a truncated policy
     assert main(["train", "--resume", str(out), "--quiet"]) == 0  # with space again, it finishes
     assert (out / "summary.json").exists()
     assert Necsa.load(out / "necsa_memory.npz").memory.n_episodes > 0
@@ -150,7 +151,7 @@ def test_train_and_sweep_refuse_a_run_directory_another_process_writes(held, cap
     before = tree(run_dir)
     assert main([*TRAIN_OK, *TINY, "--out", str(run_dir)]) == 2
     err = capsys.readouterr().err
-    assert f"is being written by pid {pid}" in err and "necsa" not in err.split("pid")[0][:0]
+    assert f"is being written by pid {pid} on " in err and "since" in err
     config = TrainConfig(env="InvertedPendulum-v5", steps=300, out=str(run_dir), quiet=True)
     assert run_one(config) == "busy"
     assert tree(run_dir) == before  # neither wrote anything
