@@ -212,7 +212,7 @@ def test_resume_refuses_a_config_that_no_longer_matches_its_checkpoint(interrupt
     assert named in (run_dir / "error.txt").read_text()
 
 
-def test_resume_with_the_recorded_settings_still_works(interrupted, tmp_path):
+def test_checkpoints_record_the_settings_they_were_trained_with(interrupted, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(interrupted, run_dir)
     record = json.loads((run_dir / "config.json").read_text())
