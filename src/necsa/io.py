@@ -47,9 +47,13 @@ class _File(io.FileIO):
             raise
 
 
+class _WriteError(OSError):
+    """A write failure already described for the user (the file and the cause)."""
+
+
 def _error(cause: OSError, message: str) -> OSError:
     """An ``OSError`` with ``cause``'s errno whose text is ``message`` alone (no ``[Errno N]`` prefix)."""
-    e = OSError(message)
+    e = _WriteError(message)
     e.errno = cause.errno  # (setting strerror or filename too would bring the prefix back)
     return e
 
@@ -96,18 +100,6 @@ def _write_file(path: str | os.PathLike, data: Data, shown: Path) -> None:
         raise _error(e, f"could not write {shown}: {e.strerror}") from None
     f = io.BufferedWriter(raw)
     try:
-        _write_into(f, raw, data, shown)
-    except BaseException:
-        try:
-            f.close()
-        except OSError:  # the buffer's rest cannot be written either: the error above says why
-            raw.close()
-        raise
-    f.close()
-
-
-def _write_into(f: io.BufferedWriter, raw: _File, data: Data, shown: Path) -> None:
-    try:
         if callable(data):
             data(f)
         else:
@@ -115,10 +107,18 @@ def _write_into(f: io.BufferedWriter, raw: _File, data: Data, shown: Path) -> No
         f.flush()
         os.fsync(raw.fileno())
     except Exception as e:
+        try:
+            f.close()
+        except OSError:  # the buffer's rest cannot be written either: the error below says why
+            raw.close()
         cause = raw.error if raw.error is not None else e if isinstance(e, OSError) else None
         if cause is None:
             raise
         raise _error(cause, f"could not write {shown}: {cause.strerror or cause} (nothing was written)") from None
+    except BaseException:
+        raw.close()
+        raise
+    f.close()
 
 
 def synced_write(path: str | os.PathLike, data: Data) -> None:
@@ -146,10 +146,11 @@ def atomic_write(path: str | os.PathLike, data: Data) -> Path:
         os.chmod(tmp, mode)
         _write_file(tmp, data, shown)
         os.replace(tmp, target)
+    except _WriteError:
+        _remove(tmp)
+        raise
     except OSError as e:
         _remove(tmp)
-        if str(shown) in str(e):
-            raise
         raise _error(e, f"could not write {shown}: {e.strerror or e} (nothing was written)") from None
     except BaseException:
         _remove(tmp)
