@@ -8,12 +8,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from necsa.core.necsa import LIMIT, Necsa, Revision, as_floats, check_finite
+from necsa.core.values import LIMIT, Revision, as_floats, check_finite
 
 __all__ = ["EpisodeStream", "FinishedEpisode"]
+
+
+class _Core(Protocol):
+    """What a stream uses of its :class:`~necsa.core.necsa.Necsa` (named here so that this module
+    does not import the one that builds streams)."""
+
+    dim: int
+    _guard: object
+
+    def process(self, x: np.ndarray, rewards: np.ndarray) -> Revision: ...
 
 
 @dataclass(frozen=True)
@@ -48,6 +59,7 @@ class _Episode:
 class EpisodeStream:
     """Collects the steps of ``n_envs`` environments and processes each episode when it ends.
 
+    >>> from necsa import Necsa
     >>> core = Necsa(low=[-1.0], high=[1.0], grid=4, order=1)
     >>> s = core.stream(n_envs=2)
     >>> out = s.step(np.zeros((2, 1)), np.ones(2), np.array([False, True]))
@@ -59,7 +71,7 @@ class EpisodeStream:
     that order would.
     """
 
-    def __init__(self, core: Necsa, n_envs: int) -> None:
+    def __init__(self, core: _Core, n_envs: int) -> None:
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
         self.core = core
