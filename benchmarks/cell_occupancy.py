@@ -34,7 +34,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     cfg = load_config(args.run)
-    if cfg.mode != "state_action" or not cfg.necsa:
+    if cfg.mode != "state_action" or cfg.method != "necsa":
         raise SystemExit("this measures NECSA runs in state_action mode (MuJoCo)")
     env = gym.make(cfg.env)
     algo = TD3 if cfg.algo == "td3" else DDPG

@@ -31,7 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from necsa.experiments.report.runs import ALGO_NAMES
+from necsa.experiments.registry import BACKBONES
 from necsa.io import atomic_write
 
 DEFAULT_ENV = {"td3": "Hopper-v5", "ddpg": "Hopper-v5", "dqn": "ALE/Breakout-v5", "rainbow": "ALE/Breakout-v5",
@@ -121,7 +121,7 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(args.out, json.dumps(result, indent=2))
-    name, unit = ALGO_NAMES[args.algo], result["unit"]
+    name, unit = BACKBONES[args.algo].display, result["unit"]
     for mode in args.revisions:
         r = result[mode]
         print(

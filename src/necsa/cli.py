@@ -11,8 +11,9 @@ import numpy as np
 from necsa import __version__
 from necsa.core import Necsa
 from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
+from necsa.experiments.config import ALGOS, DEVICES, MEASURES, METHOD_NAMES, MODES, REVISIONS
+from necsa.experiments.methods.gem import PAIRINGS
 from necsa.experiments.presets import DRQV2_SCHEDULES
-from necsa.experiments.train import ALGOS, DEVICES, MEASURES, MODES, REVISIONS
 
 
 def _demo_episode(rng: np.random.Generator, length: int, skill: float) -> tuple[np.ndarray, np.ndarray]:
@@ -88,11 +89,13 @@ def _int_or_auto(text: str) -> int | str:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train NECSA (or the plain baseline with --no-necsa): TD3/DDPG on MuJoCo, DQN/Rainbow on Atari, DrQ-v2 on DMC."""
+    """Train a method (NECSA, EMAC, or none: the plain baseline) on a backbone: TD3/DDPG on MuJoCo, DQN/Rainbow on
+    Atari, DrQ-v2 on DMC."""
     import dataclasses
     import tomllib
 
-    from necsa.experiments.train import TrainConfig, resume, train
+    from necsa.experiments.config import TrainConfig, config_from_record
+    from necsa.experiments.train import resume, train
 
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     if args.resume:
@@ -106,20 +109,20 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.config:
         with open(args.config, "rb") as f:
             values.update(tomllib.load(f))
-        unknown = sorted(set(values) - fields)
+        unknown = sorted(set(values) - fields - {"necsa"})  # necsa = true/false: the older spelling of method
         if unknown:
             raise ValueError(
                 f"{args.config}: unknown settings {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
             )
+        if "necsa" in values and args.method is not None:
+            values.pop("necsa")  # the flag overrides the file's necsa = true/false
     for name in fields:
         v = getattr(args, name, None)
         if v is not None:
             values[name] = v
     if "env" not in values:
         raise ValueError("give --env (for example --env Hopper-v5) or env = ... in the config file")
-    if isinstance(values.get("hidden_sizes"), list):  # (any other value is named by TrainConfig's check)
-        values["hidden_sizes"] = tuple(values["hidden_sizes"])
-    run_dir = train(TrainConfig(**values))
+    run_dir = train(config_from_record(values))
     print(f"run written to {run_dir}")
     return 0
 
@@ -153,13 +156,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         grid[name] = values
     fixed = dict(spec.get("fixed", {}))
     fixed.update({k: getattr(args, k) for k in SWEEP_FIXED if getattr(args, k) is not None})
-    algos = args.algo or spec.get("algo", ["td3"])
-    necsa = [_on_off(v) for v in (args.necsa or spec.get("necsa", ["on", "off"]))]
+    algos = args.algo or spec.get("algo")
+    if (args.method or spec.get("method")) and (args.necsa or spec.get("necsa")):
+        raise ValueError("give the methods once: --method (necsa, emac, none...) or --necsa on/off, not both")
+    if args.method or spec.get("method"):
+        methods = list(args.method or spec.get("method"))
+    else:
+        methods = ["necsa" if _on_off(v) else "none" for v in (args.necsa or spec.get("necsa", ["on", "off"]))]
     configs = expand(
         out,
         envs,
         algos=algos,
-        necsa=necsa,
+        methods=methods,
         seeds=parse_seeds(args.seeds) if args.seeds else spec.get("seeds", [0]),
         grid=grid,
         **fixed,
@@ -184,15 +192,109 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not 1 <= args.reps <= 10**6:
         raise ValueError(f"--reps must be in [1, 1000000] (bootstrap resamples), got {args.reps}")
     report = write_report(
-        args.runs,
+        args.runs[0] if len(args.runs) == 1 else args.runs,
         args.out,
         at=parse_budgets(args.at),
         normalize=args.normalize,
         reps=args.reps,
         include_unfinished=args.include_unfinished,
+        against=args.against,
     )
     print(f"{report['runs']} runs -> {args.out}/report.md, report.json and {len(report['figures'])} figures")
     return 0
+
+
+# help of each TrainConfig setting's flag; every field has a flag (add_config_flags), help or not
+FLAG_HELP = {
+    "env": "Gymnasium task, e.g. Hopper-v5",
+    "algo": "backbone: td3 or ddpg (MuJoCo; default: the method's, td3, EMAC ddpg), dqn or rainbow (Atari), "
+    "drqv2 (DMControl pixels)",
+    "method": "necsa (default), emac (EMAC, Kuznetsov & Filchenkov 2021), gem (GEM, Hu et al. 2021) or none (the "
+    "plain backbone)",
+    "steps": "env steps (default 100000); DrQ-v2: env frames",
+    "out": "run directory (default runs/ENV-[METHOD-]ALGO-SEED)",
+    "preset": "authors (default: the authors' effective values) or paper",
+    "mode": "default state_action; Atari, DMControl: hidden",
+    "measure": "score patterns by returns (NECSA) or critic Q",
+    "projection_dim": "project x to D dimensions first; auto: choose on the random warm-up (SPEC 12)",
+    "projection_rule": "how a fixed projection is drawn and bounded (SPEC 2): gaussian (the paper), uniform (the "
+    "DrQ-v2 fork; the DMControl authors preset's)",
+    "target_hit_rate": "auto: the hit rate aimed for (0.2)",
+    "calibration_steps": "auto: steps to calibrate on (default: the random start steps)",
+    "bounds": "grid observations in [-B, B] (overrides the preset)",
+    "score_range": "initial return range of the scores (authors preset: 0,1000 MuJoCo, 0,1 Atari; paper: seen)",
+    "baseline": "what a window's score is compared with (SPEC 10; all)",
+    "baseline_rate": "behaviour baseline's EMA rate (0.05)",
+    "form": "additive (the paper) or potential-based shaping (SPEC 10)",
+    "backoff": "revise by the longest order 1..m in memory (SPEC 10)",
+    "prior": "n0 pseudo-occurrences at the mean return (SPEC 10; 0)",
+    "memory_capacity": "keep at most this many patterns, least recently updated evicted (SPEC 11; default unbounded)",
+    "eval_every": "default 5000",
+    "eval_episodes": "default 10",
+    "learning_starts": "random steps before learning (10000; DQN 5000; EMAC: the authors' per task)",
+    "learning_rate": "3e-4; DQN 1e-4; EMAC 1e-3",
+    "train_freq": "env steps per gradient step (1; DQN 4)",
+    "n_steps": "DQN: n-step returns (3)",
+    "target_update": "DQN: steps between target updates (500)",
+    "exploration_steps": "DQN: epsilon 1 -> 0.05 over (min(1M, steps/10)); DrQ-v2: std 1 -> 0.1",
+    "schedule": "DrQ-v2's exploration schedule: official (DrQ-v2's per task, default) or fork (the NECSA fork's: "
+    "std 1 -> 0.1 over 1M frames on every task, 500k-frame budget)",
+    "hidden_sizes": "MLP layer sizes (default 256 256; GEM 400 300)",
+    "gradient_steps": "gradient steps per update (1; GEM 200 every 100 env steps)",
+    "gem_pairing": "GEM's critic targets: broadcast (their code: every critic on R_A and R_B, default) or paired "
+    "(critics 1-2 on R_A, 3-4 on R_B)",
+    "gamma": "discount (0.99)",
+    "tau": "target networks' update rate (0.005; DrQ-v2 0.01)",
+    "exploration_noise": "TD3/DDPG: std of the Gaussian action noise, in units of the action range (0.1)",
+    "timeout_terminal": "treat a time-limit step as terminal, as the EMAC authors' buffer (default: SB3's "
+    "bootstrapping there)",
+    "emac_alpha": "EMAC: weight of the memory term in the critic loss (the authors' per task; 0.1)",
+    "emac_k": "EMAC: nearest neighbours a lookup averages (2; Swimmer 1)",
+    "emac_beta": "EMAC: prioritised replay's exponent, 0: uniform (Hopper 0.1, Walker2d 0.5; else 0)",
+    "emac_key_dim": "EMAC: dimensions of the random projection of [s; a] (4)",
+    "checkpoint_every": "default 10000, 0: none",
+    "threads": "torch threads (default 1)",
+    "device": "torch device: auto (default: CUDA where there is one), cpu, cuda",
+    "quiet": "no progress bar",
+}
+# the choices of settings typed str whose values come from a list
+_CHOICES = {
+    "algo": ALGOS, "method": METHOD_NAMES, "mode": MODES, "revision": REVISIONS, "measure": MEASURES,
+    "device": DEVICES, "projection_rule": PROJECTION_RULES, "baseline": BASELINES, "form": FORMS,
+    "schedule": tuple(DRQV2_SCHEDULES), "gem_pairing": PAIRINGS,
+}  # fmt: skip
+_METAVARS = {"projection_dim": "D|auto", "score_range": "LO,HI|seen"}
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per :class:`~necsa.experiments.config.TrainConfig` setting (``--learning-rate`` for
+    ``learning_rate``), typed from the field; every flag defaults to None (the setting's own default)."""
+    import dataclasses
+    import types
+    import typing
+
+    from necsa.experiments.config import TrainConfig
+
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
+        union = typing.get_origin(hint) in (typing.Union, types.UnionType)
+        kinds = set(typing.get_args(hint)) - {type(None)} if union else {hint}
+        kw: dict = {"dest": f.name, "help": FLAG_HELP.get(f.name)}
+        if kinds == {bool}:
+            kw.update(action="store_const", const=True)
+        elif any(typing.get_origin(k) is tuple for k in kinds):
+            kw.update(type=int, nargs="+")
+        elif kinds == {int, str}:
+            kw.update(type=_int_or_auto, metavar=_METAVARS.get(f.name))
+        else:
+            (kind,) = kinds
+            kw["type"] = kind if kind in (int, float) else str
+            if f.name in _CHOICES:
+                kw["choices"] = _CHOICES[f.name]
+            elif f.name in _METAVARS:
+                kw["metavar"] = _METAVARS[f.name]
+        parser.add_argument(flag, **kw)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -218,100 +320,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help=cmd_train.__doc__, description=cmd_train.__doc__)
     t.add_argument("--config", help="a TOML file with the same settings (flags override it)")
-    t.add_argument("--env", help="Gymnasium task, e.g. Hopper-v5")
-    t.add_argument(
-        "--algo",
-        choices=ALGOS,
-        help="td3 or ddpg (MuJoCo, default td3), dqn or rainbow (Atari), drqv2 (DMControl pixels)",
-    )
-    t.add_argument("--seed", type=int)
-    t.add_argument("--steps", type=int, help="env steps (default 100000); DrQ-v2: env frames")
-    t.add_argument("--out", help="run directory (default runs/ENV-[necsa-]ALGO-SEED)")
-    t.add_argument("--no-necsa", dest="necsa", action="store_const", const=False, help="the plain baseline")
-    t.add_argument("--preset", help="authors (default: the authors' effective values) or paper")
-    t.add_argument("--grid", type=int)
-    t.add_argument("--order", type=int)
-    t.add_argument("--epsilon", type=float)
-    t.add_argument("--mode", choices=MODES, help="default state_action; Atari, DMControl: hidden")
-    t.add_argument("--revision", choices=REVISIONS)
-    t.add_argument("--measure", choices=MEASURES, help="score patterns by returns (NECSA) or critic Q")
-    t.add_argument(
-        "--projection-dim",
-        dest="projection_dim",
-        type=_int_or_auto,
-        metavar="D|auto",
-        help="project x to D dimensions first; auto: choose on the random warm-up (SPEC 12)",
-    )
-    t.add_argument(
-        "--projection-rule",
-        dest="projection_rule",
-        choices=PROJECTION_RULES,
-        help="how a fixed projection is drawn and bounded (SPEC 2): gaussian (the paper), uniform (the DrQ-v2 fork; "
-        "the DMControl authors preset's)",
-    )
-    t.add_argument("--target-hit-rate", dest="target_hit_rate", type=float, help="auto: the hit rate aimed for (0.2)")
-    t.add_argument(
-        "--calibration-steps",
-        dest="calibration_steps",
-        type=int,
-        help="auto: steps to calibrate on (default: the random start steps)",
-    )
-    t.add_argument("--bounds", type=float, help="grid observations in [-B, B] (overrides the preset)")
-    t.add_argument(
-        "--score-range",
-        dest="score_range",
-        metavar="LO,HI|seen",
-        help="initial return range of the scores (authors preset: 0,1000 MuJoCo, 0,1 Atari; paper: seen)",
-    )
-    t.add_argument("--baseline", choices=BASELINES, help="what a window's score is compared with (SPEC 10; all)")
-    t.add_argument("--baseline-rate", dest="baseline_rate", type=float, help="behaviour baseline's EMA rate (0.05)")
-    t.add_argument("--form", choices=FORMS, help="additive (the paper) or potential-based shaping (SPEC 10)")
-    t.add_argument(
-        "--backoff", action="store_const", const=True, help="revise by the longest order 1..m in memory (SPEC 10)"
-    )
-    t.add_argument("--prior", type=float, help="n0 pseudo-occurrences at the mean return (SPEC 10; 0)")
-    t.add_argument(
-        "--memory-capacity",
-        dest="memory_capacity",
-        type=int,
-        help="keep at most this many patterns, least recently updated evicted (SPEC 11; default unbounded)",
-    )
-    t.add_argument("--eval-every", dest="eval_every", type=int, help="default 5000")
-    t.add_argument("--eval-episodes", dest="eval_episodes", type=int, help="default 10")
-    t.add_argument(
-        "--learning-starts", dest="learning_starts", type=int, help="steps before learning (10000; DQN 5000)"
-    )
-    t.add_argument("--learning-rate", dest="learning_rate", type=float, help="3e-4; DQN 1e-4")
-    t.add_argument("--train-freq", dest="train_freq", type=int, help="env steps per gradient step (1; DQN 4)")
-    t.add_argument("--n-steps", dest="n_steps", type=int, help="DQN: n-step returns (3)")
-    t.add_argument("--target-update", dest="target_update", type=int, help="DQN: steps between target updates (500)")
-    t.add_argument(
-        "--exploration-steps",
-        dest="exploration_steps",
-        type=int,
-        help="DQN: epsilon 1 -> 0.05 over (min(1M, steps/10))",
-    )
-    t.add_argument(
-        "--schedule",
-        choices=list(DRQV2_SCHEDULES),
-        help="DrQ-v2's exploration schedule: official (DrQ-v2's per task, default) or fork (the NECSA fork's: "
-        "std 1 -> 0.1 over 1M frames on every task, 500k-frame budget)",
-    )
-    t.add_argument("--batch-size", dest="batch_size", type=int)
-    t.add_argument("--buffer-size", dest="buffer_size", type=int)
-    t.add_argument("--hidden-sizes", dest="hidden_sizes", type=int, nargs="+", help="default 256 256")
-    t.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, help="default 10000, 0: none")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run from its last checkpoint")
-    t.add_argument("--threads", type=int, help="torch threads (default 1)")
-    t.add_argument("--device", choices=DEVICES, help="torch device: auto (default: CUDA where there is one), cpu, cuda")
-    t.add_argument("--quiet", action="store_const", const=True, help="no progress bar")
+    t.add_argument(
+        "--no-necsa", dest="method", action="store_const", const="none", help="the plain baseline (--method none)"
+    )
+    add_config_flags(t)
     t.set_defaults(func=cmd_train)
 
     w = sub.add_parser("sweep", help=cmd_sweep.__doc__, description=cmd_sweep.__doc__)
     w.add_argument("--file", help="a TOML sweep file with the same keys ([set] and [fixed] tables); flags override it")
     w.add_argument("--env", nargs="+", help="tasks, e.g. Hopper-v5 Walker2d-v5")
-    w.add_argument("--algo", nargs="+", choices=ALGOS, help="backbones (default td3)")
-    w.add_argument("--necsa", nargs="+", help="on, off or both (default: on off)")
+    w.add_argument("--algo", nargs="+", choices=ALGOS, help="backbones (default: each method's: td3; EMAC ddpg)")
+    w.add_argument("--method", nargs="+", choices=METHOD_NAMES, help="methods to cross, e.g. necsa emac none")
+    w.add_argument("--necsa", nargs="+", help="on, off or both (default: on off): --method necsa none")
     w.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default 0)")
     w.add_argument("--set", action="append", metavar="NAME=V1,V2", help="cross a setting, e.g. --set order=1,2,3")
     w.add_argument("--steps", type=int)
@@ -328,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_sweep)
 
     r = sub.add_parser("report", help=cmd_report.__doc__, description=cmd_report.__doc__)
-    r.add_argument("runs", metavar="RUNS_DIR", help="a directory of run directories (searched recursively)")
+    r.add_argument("runs", metavar="RUNS_DIR", nargs="+",
+                   help="directories of run directories (searched recursively), or run directories")  # fmt: skip
     r.add_argument("--out", required=True, help="where report.md, report.json and the PNGs go")
     r.add_argument("--at", help="budgets for extra columns, e.g. 50k,100k")
     r.add_argument(
@@ -339,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
     r.add_argument("--include-unfinished", action="store_true", help="also read runs without summary.json")
+    r.add_argument("--against", metavar="LABEL", help="P(X > LABEL) for every method X, e.g. --against TD3")
     r.set_defaults(func=cmd_report)
     return p
 

@@ -85,7 +85,7 @@ def test_baseline_drqv2_run_learns_and_revises_nothing(tmp_path, monkeypatch):
     updates = []
     update = DrQv2Backbone.update
     monkeypatch.setattr(DrQv2Backbone, "update", lambda self: updates.append(self.step) or update(self))
-    run = train(TrainConfig(**SMALL, steps=1200, learning_starts=1000, necsa=False, out=str(tmp_path / "plain")))
+    run = train(TrainConfig(**SMALL, steps=1200, learning_starts=1000, method="none", out=str(tmp_path / "plain")))
     # the authors' rate: update_every_steps 2 agent steps = one update per 4 frames after the seed frames
     assert updates == list(range(1000, 1200, 4))
     (row,) = read_csv(run / "episodes.csv")

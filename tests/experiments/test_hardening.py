@@ -223,7 +223,7 @@ def test_checkpoints_record_the_settings_they_were_trained_with(interrupted, tmp
     (run_dir / "config.json").write_text(json.dumps(record))
     checkpoint = sorted((run_dir / "checkpoints").glob("step-*"))[-1]
     saved = json.loads((checkpoint / "run.json").read_text())["config"]
-    assert saved["seed"] == 0 and saved["steps"] == 100000 and saved["necsa"] is False
+    assert saved["seed"] == 0 and saved["steps"] == 100000 and saved["method"] == "none"
 
 
 # ----------------------------------------------------------------------------------------- the report
@@ -242,7 +242,7 @@ def test_report_refuses_two_copies_of_one_run(tmp_path, capsys):
     root = tmp_path / "runs"
     _fake_run(root / "a-0", seed=0)
     _fake_run(root / "a-1", seed=1)
-    _fake_run(root / "b-0", seed=0, necsa=False)
+    _fake_run(root / "b-0", seed=0, method="none")
     assert main(["report", str(root), "--out", str(tmp_path / "report"), "--reps", "50"]) == 0
     shutil.copytree(root / "a-1", root / "backup" / "a-1")
     assert main(["report", str(root), "--out", str(tmp_path / "report2"), "--reps", "50"]) == 2

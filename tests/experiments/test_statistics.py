@@ -52,7 +52,7 @@ def test_aggregates_leave_numpys_global_generator_as_they_found_it():
 
 
 def _run(env: str, seed: int, necsa: bool, returns: list[float], random_return: float) -> Run:
-    config = {"env": env, "seed": seed, "necsa": necsa, "algo": "td3"}
+    config = {"env": env, "seed": seed, "method": "necsa" if necsa else "none", "algo": "td3"}
     steps = np.arange(1, len(returns) + 1) * 1000
     label = "NECSA-TD3" if necsa else "TD3"
     return Run(Path(f"{env}-{necsa}-{seed}"), config, steps, np.array(returns, float), random_return, True, label)

@@ -46,7 +46,7 @@ def test_parsing():
 
 
 def test_expand_names_and_shares_baselines(tmp_path):
-    configs = expand(tmp_path, ["Hopper-v5"], necsa=[True, False], seeds=[0, 1], grid={"order": [1, 3]}, steps=10)
+    configs = expand(tmp_path, ["Hopper-v5"], methods=["necsa", "none"], seeds=[0, 1], grid={"order": [1, 3]}, steps=10)
     names = [os.path.basename(c.out) for c in configs]
     assert names == [
         "Hopper-v5-necsa-td3-order=1-0",
@@ -68,7 +68,7 @@ def _eval_means(run):
 
 def test_local_sweep_then_report(tmp_path):
     out = tmp_path / "sweep"
-    configs = expand(out, ["InvertedPendulum-v5"], necsa=[True, False], seeds=[0, 1], **FIXED)
+    configs = expand(out, ["InvertedPendulum-v5"], methods=["necsa", "none"], seeds=[0, 1], **FIXED)
     result = run_sweep(configs, workers=2, progress=False)
     assert result.count("finished") == 4 and not result.failed
     again = run_sweep(configs, workers=2, progress=False)
@@ -182,7 +182,9 @@ def test_ray_sweep(tmp_path):
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         out = tmp_path / "ray"
-        configs = expand(out, ["InvertedPendulum-v5"], necsa=[True, False], seeds=[0, 1], **dict(FIXED, steps=400))
+        configs = expand(
+            out, ["InvertedPendulum-v5"], methods=["necsa", "none"], seeds=[0, 1], **dict(FIXED, steps=400)
+        )
         result = run_sweep(configs, ray_address="auto", progress=False)
         assert result.count("finished") == 4, result.status
         assert run_sweep(configs, ray_address="auto", progress=False).count("skipped") == 4

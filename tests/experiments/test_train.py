@@ -50,7 +50,7 @@ def test_necsa_run_revises_and_logs(tmp_path):
 
 
 def test_baseline_run_revises_nothing(tmp_path):
-    run = train(TrainConfig(**SMALL, necsa=False, out=str(tmp_path / "td3")))
+    run = train(TrainConfig(**SMALL, method="none", out=str(tmp_path / "td3")))
     eps = read_csv(run / "episodes.csv")
     assert len(eps) > 10
     assert all(r["raw_return"] == r["revised_return"] for r in eps)
@@ -153,7 +153,7 @@ def kill_after_first_checkpoint(argv, run_dir, checkpoints=1):
 @pytest.mark.parametrize("necsa, revision", [(True, "episode"), (True, "sample"), (False, "episode")])
 def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
     """Kill a run with SIGKILL after its first checkpoint, resume it: same logs, same final policy."""
-    settings = dict(SMALL, steps=2000, checkpoint_every=500, necsa=necsa, revision=revision)
+    settings = dict(SMALL, steps=2000, checkpoint_every=500, method="necsa" if necsa else "none", revision=revision)
     whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
     assert not (whole / "checkpoints").exists()  # a finished run keeps no checkpoints
 

@@ -86,7 +86,7 @@ def test_rule_compares_on_stage_one_seeds_once_stage_two_adds_seeds():
     v = _variants()
 
     def run(env: str, seed: int, label: str, auc: float) -> Run:
-        config = {"env": env, "seed": seed, "necsa": True, "algo": "td3"}
+        config = {"env": env, "seed": seed, "method": "necsa", "algo": "td3"}
         return Run(Path(f"{env}-{label}-{seed}"), config, np.array([1000, 2000]), np.full(2, auc), 0.0, True, label)
 
     runs = []

@@ -43,9 +43,9 @@ from necsa.experiments.dmc import ACTION_REPEAT, FRAMES, dmc_state, make_dmc_env
 from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
-    from necsa import Necsa
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.methods.base import Method
     from necsa.experiments.run import Run
-    from necsa.experiments.train import TrainConfig
 
 __all__ = [
     "FEATURE_DIM",
@@ -266,11 +266,11 @@ class DrQv2Backbone:
 
     unit: ClassVar[str] = "frame"
 
-    def __init__(self, config: TrainConfig, core: Necsa | None, run_dir: Path) -> None:
+    def __init__(self, config: TrainConfig, method: Method, run_dir: Path) -> None:
         if config.train_freq % ACTION_REPEAT or config.learning_starts % ACTION_REPEAT:
             raise ValueError(f"DrQ-v2 counts frames in steps of {ACTION_REPEAT}: --train-freq and --learning-starts "
                              f"must be multiples of {ACTION_REPEAT}")  # fmt: skip
-        self.config, self.core = config, core
+        self.config, self.method, self.core = config, method, method.core  # NECSA runs in this backbone's buffer
         self.device = _device(config.device)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
@@ -418,8 +418,7 @@ class DrQv2Backbone:
         if self.core is not None:
             arrays["episode_features"] = np.array(self.episode_features, dtype=np.float64).reshape(-1, FEATURE_DIM)
         synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
-        if self.core is not None:
-            self.core.save(directory / "necsa_memory.npz")
+        self.method.save(directory)
         state = {
             "step": self.step,
             "buffer": values,
@@ -445,8 +444,8 @@ class DrQv2Backbone:
             mine = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith(prefix + "/")}
             set_dmc_state(env, state[prefix], mine)
         self.obs = arrays["obs"]
+        self.method.restore(directory)
         if self.core is not None:
-            self.core.load_memory(directory / "necsa_memory.npz")
             self.episode_features = list(arrays.get("episode_features", np.zeros((0, FEATURE_DIM))))
         self.episode_return, self.episode_length = state["episode"]
         self.rng.bit_generator.state = state["sample_rng"]

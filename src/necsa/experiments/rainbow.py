@@ -30,9 +30,9 @@ from necsa.experiments.run import EVAL_EPSILON
 from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
-    from necsa import Necsa
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.methods.base import Method
     from necsa.experiments.run import Run
-    from necsa.experiments.train import TrainConfig
 
 __all__ = ["RainbowBackbone"]
 
@@ -115,15 +115,15 @@ class RainbowBackbone:
 
     unit: ClassVar[str] = "step"
 
-    def __init__(self, config: TrainConfig, core: Necsa | None, run_dir: Path) -> None:
-        self.config, self.core = config, core
-        self.algorithm, self.buffer, self.train_collector, self.test_collector = _build(config, core)
+    def __init__(self, config: TrainConfig, method: Method, run_dir: Path) -> None:
+        self.config, self.method = config, method
+        self.algorithm, self.buffer, self.train_collector, self.test_collector = _build(config, method.core)
         self.step = 0
 
     def train(self, run: Run) -> None:
         from tianshou.utils.torch_utils import policy_within_training_step
 
-        config, core, algorithm, buffer = self.config, self.core, self.algorithm, self.buffer
+        config, method, algorithm, buffer = self.config, self.method, self.algorithm, self.buffer
         policy = algorithm.policy
         self.train_collector.reset()
         while self.step < config.steps:
@@ -137,8 +137,8 @@ class RainbowBackbone:
                 if step + n > config.learning_starts:
                     algorithm.update(buffer=buffer, sample_size=config.batch_size)
             self.step = step = step + n
-            if core is not None:
-                for rec in buffer.pop_finished():
+            if method.logs_episodes:
+                for rec in method.pop_episodes(buffer):
                     run.episode(dict(rec.to_dict(), step=step - (buffer.n_adds - rec.added)))
             else:
                 for g, length in zip(stats.returns, stats.lens, strict=True):
@@ -165,8 +165,7 @@ class RainbowBackbone:
         if hasattr(buffer, "raw_rew"):
             arrays["raw_rew"] = buffer.raw_rew
         synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
-        if self.core is not None:
-            self.core.save(directory / "necsa_memory.npz")
+        self.method.save(directory)
         state = {
             "step": self.step,
             "algorithm_iter": int(algorithm._iter),
@@ -181,7 +180,7 @@ class RainbowBackbone:
     def restore(self, directory: Path) -> None:
         import torch
 
-        algorithm, buffer, core = self.algorithm, self.buffer, self.core
+        algorithm, buffer = self.algorithm, self.buffer
         state = json.loads((directory / "state.json").read_text())
         blob = torch.load(directory / "model.pt", weights_only=True)
         algorithm.load_state_dict(blob["algorithm"])
@@ -203,8 +202,8 @@ class RainbowBackbone:
             last = int(buffer.last_index[0]) if np.ndim(buffer.last_index) else int(buffer.last_index)
             buffer._meta.truncated[last] = True
             buffer._meta.done[last] = True
-        if core is not None:
-            core.load_memory(directory / "necsa_memory.npz")
+        self.method.restore(directory)
+        if hasattr(buffer, "drop_open_episode"):  # NECSA's buffer: the open game's steps are not revised
             buffer.drop_open_episode()
         set_global_rng_state(state["rng"])
         torch.set_rng_state(blob["torch_rng"])

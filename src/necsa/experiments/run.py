@@ -6,7 +6,7 @@ row), TensorBoard logs under ``tb/``, ``checkpoints/`` while the run is going, a
 policy, the NECSA memory and ``summary.json`` (written last: it marks the run finished).
 
 A backbone (SB3 TD3/DDPG/DQN in ``sb3.py``, Tianshou Rainbow in ``rainbow.py``, DrQ-v2 in
-``drqv2.py``) implements :class:`Backbone`: it is built from the config and the core, trains until
+``drqv2.py``) implements :class:`Backbone`: it is built from the config and the method, trains until
 the run's last step, calling :meth:`Run.episode` for each finished episode and :meth:`Run.advanced`
 after each chunk of env steps is stored, evaluates a number of episodes, and saves and restores its
 state in a checkpoint directory. :func:`execute` does everything else:
@@ -36,11 +36,12 @@ import numpy as np
 
 from necsa import __version__
 from necsa.experiments.checkpoint import latest_checkpoint, write_checkpoint_dir
+from necsa.experiments.config import BOOKKEEPING, RESUME_OVERRIDES
 from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
-    from necsa import Necsa
-    from necsa.experiments.train import TrainConfig
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.methods.base import Method
 
 __all__ = [
     "BOOKKEEPING",
@@ -75,10 +76,6 @@ EPISODE_COLUMNS = [
     "positive_fraction",
 ]
 RUN_STATE = "run.json"  # this layer's bookkeeping in a checkpoint directory
-# settings that never go into a run's identity (how it is shown, not what it computes)
-BOOKKEEPING = ("out", "quiet", "threads", "device")
-# settings that may change when a run is resumed (they do not change what is computed)
-RESUME_OVERRIDES = ("quiet", "threads", "device")
 
 
 def check_resumable(settings: dict, recorded: dict | None, checkpoint_step: int, where: Path) -> None:
@@ -118,8 +115,9 @@ def episode_columns(unit: str = "step") -> list[str]:
 class Backbone(Protocol):
     """What a training algorithm gives the run layer.
 
-    ``__init__(config, core, run_dir)`` builds the learner (with NECSA's buffer when ``core`` is not
-    None); :attr:`step` counts the env steps (or frames, see :attr:`unit`) taken so far.
+    ``__init__(config, method, run_dir)`` builds the learner with what the method
+    (:class:`~necsa.experiments.methods.base.Method`) changes in it; :attr:`step` counts the env
+    steps (or frames, see :attr:`unit`) taken so far.
     """
 
     unit: ClassVar[str]  # what ``step`` counts and eval.csv's first column is named: "step" or "frame"
@@ -221,8 +219,8 @@ class Run:
     values of its own there too).
     """
 
-    def __init__(self, config: TrainConfig, core: Necsa | None, backbone: Backbone) -> None:
-        self.config, self.core, self.backbone = config, core, backbone
+    def __init__(self, config: TrainConfig, method: Method, backbone: Backbone) -> None:
+        self.config, self.method, self.backbone = config, method, backbone
         self.run_dir = config.run_dir
         self.unit = getattr(backbone, "unit", "step")
         self.state: dict[str, Any] = {
@@ -248,9 +246,8 @@ class Run:
         row = dict(row)
         step = row[self.unit] = row.pop("step")
         self._logs[1].write(row)
-        if self.core is not None:
-            for name in ("patterns", "hit_rate", "mean_abs_delta"):
-                self._writer.add_scalar(f"necsa/{name}", row[name], step)
+        for name, value in self.method.scalars(row).items():
+            self._writer.add_scalar(name, value, step)
 
     def advanced(self, step: int) -> None:
         """The env steps up to ``step`` are stored: evaluate if a multiple of ``eval_every`` was
@@ -260,11 +257,8 @@ class Run:
             self.evaluate(step // every * every)
         self._bar.update(step - self._shown)
         self._shown = step
-        post = {"eval": f"{self.state['last_eval']:.1f}"}
-        if self.core is not None:
-            post["patterns"] = len(self.core.memory)
-        self._bar.set_postfix(post, refresh=False)
-        self._record_calibration()
+        self._bar.set_postfix({"eval": f"{self.state['last_eval']:.1f}", **self.method.progress()}, refresh=False)
+        self.method.advanced(self.run_dir, self.state)
         self.checkpoint(step)
 
     # ------------------------------------------------------------------ the protocol
@@ -301,18 +295,6 @@ class Run:
 
         return write_checkpoint_dir(self.run_dir, step, write)
 
-    def _record_calibration(self) -> None:
-        """Once an ``auto`` abstraction has chosen (SPEC 12): ``config.json`` gains ``calibration``, the log a line."""
-        core = self.core
-        if core is None or core.calibration is None or self.state.get("calibration_recorded"):
-            return
-        path = self.run_dir / "config.json"
-        record = json.loads(path.read_text())
-        record["calibration"] = core.calibration.to_dict()
-        atomic_write(path, json.dumps(record, indent=2))
-        print(f"{self.run_dir.name}: auto abstraction: {core.calibration.reason}", flush=True)
-        self.state["calibration_recorded"] = True
-
     # ------------------------------------------------------------------ start and finish
     def _start(self, resume: bool) -> None:
         from torch.utils.tensorboard import SummaryWriter
@@ -325,7 +307,8 @@ class Run:
         run_dir.mkdir(parents=True, exist_ok=True)
         if checkpoint is None:
             record = dataclasses.asdict(config)
-            record["necsa_core"] = self.core.config.to_dict() if self.core else None
+            record["necsa_core"] = None
+            record.update(self.method.record())
             record["versions"] = _versions()
             atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
             for name in ("eval.csv", "episodes.csv"):
@@ -363,18 +346,14 @@ class Run:
         """Write the final policy, memory and ``summary.json`` (last: it marks the run finished)."""
         run_dir, config = self.run_dir, self.config
         self.backbone.save_policy(run_dir / "policy.pt")
-        if self.core is not None:
-            self.core.save(run_dir / "necsa_memory.npz")
         summary = {
             "steps": config.steps,
             "wall_seconds": self.state["wall_seconds"] + time.perf_counter() - self._t0,
             "final_eval_mean": self.state["last_eval"],
-            "patterns": len(self.core.memory) if self.core else 0,
             "resumed_at": self.state["resumed_at"],
             "resumed_on": self.state.get("resumed_on", []),
         }
-        if self.core is not None:  # the visit density of the longest patterns, so reports need no memory file
-            summary["visits"] = self.core.memory.visit_histogram().tolist()
+        summary.update(self.method.finish(run_dir))
         if self.unit != "step":
             summary["unit"] = self.unit
         atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
@@ -382,10 +361,11 @@ class Run:
         return run_dir
 
 
-def execute(config: TrainConfig, backbone_class: type, core: Necsa | None, resume: bool) -> Path:
-    """Train (or, with ``resume``, continue from its last checkpoint) one run with a backbone; return its directory."""
-    backbone = backbone_class(config, core, config.run_dir)
-    run = Run(config, core, backbone)
+def execute(config: TrainConfig, backbone_class: type, method: Method, resume: bool) -> Path:
+    """Train (or, with ``resume``, continue from its last checkpoint) one run of a method on a
+    backbone; return its directory."""
+    backbone = backbone_class(config, method, config.run_dir)
+    run = Run(config, method, backbone)
     run._start(resume)
     try:
         backbone.train(run)

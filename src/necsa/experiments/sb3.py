@@ -1,7 +1,8 @@
 """The Stable-Baselines3 backbone: TD3 and DDPG on MuJoCo, DQN on Atari, with NECSA's replay buffer.
 
-Read top to bottom: the model (SB3's algorithm; with NECSA on, ``NecsaReplayBuffer`` or its n-step
-version from ``necsa.adapters.sb3``, and for DQN the hidden features of the Q-network's trunk) ->
+Read top to bottom: the model (SB3's algorithm, TD3 and DDPG with the learner hooks of
+``learners.py``; the method's replay buffer, hooks and attachments: NECSA's ``NecsaReplayBuffer``,
+EMAC's memory) ->
 training through ``model.learn`` with a callback that hands finished episodes and stored steps to
 the run layer (``run.py``) -> evaluation (deterministic; Atari epsilon-greedy 0.005 on full games)
 -> checkpoints.
@@ -15,7 +16,8 @@ formats (no pickle):
 - ``buffer.npz``: the filled part of the replay buffer, NECSA's raw rewards, pattern keys and open
   episodes included, and both envs' state (MuJoCo physics through ``mj_getState``, the ALE's
   emulator, time limit, Monitor);
-- ``necsa_memory.npz``: the NECSA core's memory (``Necsa.save``);
+- the method's own files (NECSA: ``necsa_memory.npz``, the core's memory); state a method keeps in
+  the replay buffer (EMAC's keys and returns) is in ``buffer.npz``;
 - ``state.json``: counters and the numpy / Python / action-space RNG states.
 """
 
@@ -28,7 +30,6 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import (
     CHECKPOINT_VERSION,
@@ -46,22 +47,21 @@ from necsa.experiments.run import EVAL_EPSILON
 from necsa.io import atomic_write, synced_write
 
 if TYPE_CHECKING:
-    from necsa import Necsa
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.methods.base import Method
     from necsa.experiments.run import Run
-    from necsa.experiments.train import TrainConfig
 
 __all__ = ["SB3Backbone"]
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
-def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
-    """The SB3 algorithm of the run, with the NECSA replay buffer when NECSA is on."""
-    import torch
-    from stable_baselines3 import DDPG, DQN, TD3
+def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
+    """The SB3 algorithm of the run, with the method's replay buffer and learner hooks."""
+    from stable_baselines3 import DQN
     from stable_baselines3.common.noise import NormalActionNoise
 
-    from necsa.adapters.sb3 import NecsaNStepReplayBuffer, NecsaReplayBuffer
+    from necsa.experiments.learners import HookedDDPG, HookedTD3
 
     kwargs = dict(
         learning_rate=config.learning_rate,
@@ -70,24 +70,22 @@ def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
         batch_size=config.batch_size,
         gamma=config.gamma,
         train_freq=config.train_freq,
-        gradient_steps=1,
+        gradient_steps=config.gradient_steps,
         tensorboard_log=str(run_dir / "tb"),
         seed=config.seed,
         device="cpu" if config.device == "auto" and not _cuda() else config.device,
         verbose=0,
     )
-    buffer_kwargs = {}
-    if core is not None:
-        buffer_kwargs = dict(necsa=core, mode=config.mode, revision=config.revision, measure=config.measure)
+    buffer_class, buffer_kwargs = method.sb3_buffer()
+    if config.timeout_terminal:  # the EMAC authors' buffer: a time-limit step is terminal (no bootstrap there)
+        buffer_kwargs = dict(buffer_kwargs, handle_timeout_termination=False)
+    if buffer_class is not None:
+        kwargs["replay_buffer_class"] = buffer_class
+    if buffer_kwargs:
+        kwargs["replay_buffer_kwargs"] = buffer_kwargs
     if config.algo == "dqn":
-        n_steps = config.n_steps
-        if core is not None:
-            kwargs["replay_buffer_class"] = NecsaNStepReplayBuffer if n_steps > 1 else NecsaReplayBuffer
-            kwargs["replay_buffer_kwargs"] = dict(
-                buffer_kwargs, **({"n_steps": n_steps, "gamma": config.gamma} if n_steps > 1 else {})
-            )
-        else:
-            kwargs["n_steps"] = n_steps
+        if buffer_class is None:
+            kwargs["n_steps"] = config.n_steps  # a method's buffer does its own n-step returns
         model = DQN(
             "CnnPolicy",
             env,
@@ -97,36 +95,25 @@ def _build_model(config: TrainConfig, env, core: Necsa | None, run_dir: Path):
             exploration_final_eps=0.05,
             **kwargs,
         )
-        if core is not None:
-            from necsa.adapters.features import HiddenFeatures
-
-            trunk = model.q_net.features_extractor.cnn
-            with torch.no_grad():
-                in_dim = int(trunk(torch.zeros(1, *env.observation_space.shape)).shape[1])
-            model.replay_buffer.feature_fn = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=config.seed)
-        return model
-    n_act = int(np.prod(env.action_space.shape))
-    kwargs.update(
-        tau=config.tau,
-        action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
-        policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
-    )
-    if core is not None:
-        kwargs["replay_buffer_class"] = NecsaReplayBuffer
-        kwargs["replay_buffer_kwargs"] = buffer_kwargs
-    if config.algo == "td3":
-        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, **kwargs)
     else:
-        model = DDPG("MlpPolicy", env, **kwargs)
-    if core is not None and config.measure == "q":
-
-        def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                obs = torch.as_tensor(observations, dtype=torch.float32)
-                act = torch.as_tensor(actions, dtype=torch.float32)
-                return model.critic.q1_forward(obs, act).numpy().reshape(-1)
-
-        model.replay_buffer.value_fn = q_values
+        n_act = int(np.prod(env.action_space.shape))
+        kwargs.update(
+            tau=config.tau,
+            action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
+            policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
+        )
+        td3 = dict(policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5)
+        own = method.sb3_learner()
+        if own is not None:  # a method with a learner of its own (GEM): TD3's settings, its policy
+            learner, extra = own
+            extra = dict(extra)
+            kwargs["policy_kwargs"] = extra.pop("policy_kwargs", kwargs["policy_kwargs"])
+            model = learner(extra.pop("policy", "MlpPolicy"), env, **td3, **extra, **kwargs)
+        elif config.algo == "td3":
+            model = HookedTD3("MlpPolicy", env, hooks=method.learner_hooks(), **td3, **kwargs)
+        else:
+            model = HookedDDPG("MlpPolicy", env, hooks=method.learner_hooks(), **kwargs)
+    method.attach(model)
     return model
 
 
@@ -172,17 +159,17 @@ class SB3Backbone:
 
     unit: ClassVar[str] = "step"
 
-    def __init__(self, config: TrainConfig, core: Necsa | None, run_dir: Path) -> None:
+    def __init__(self, config: TrainConfig, method: Method, run_dir: Path) -> None:
         from stable_baselines3.common.monitor import Monitor
 
-        self.config, self.core = config, core
+        self.config, self.method = config, method
         self.atari = is_atari(config.env)
         # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
         self.env = make_env(config.env, training=True) if self.atari else Monitor(make_env(config.env))
         self.eval_env = make_env(config.env, training=False) if self.atari else Monitor(make_env(config.env))
         if config.checkpoint_every:
             check_env_savable(self.env)
-        self.model = _build_model(config, self.env, core, run_dir)
+        self.model = _build_model(config, self.env, method, run_dir)
         self.eval_env.reset(seed=config.seed + 10_000)
         self._resumed = False
 
@@ -193,26 +180,26 @@ class SB3Backbone:
     def train(self, run: Run) -> None:
         from stable_baselines3.common.callbacks import BaseCallback
 
-        core, resumed, state = self.core, self._resumed, run.state
+        method, resumed, state = self.method, self._resumed, run.state
 
         class Hooks(BaseCallback):
             def _on_training_start(self) -> None:
                 # a checkpoint is taken before its step's gradient update: do that update first
                 if resumed and self.model.num_timesteps > self.model.learning_starts:
-                    self.model.train(batch_size=self.model.batch_size, gradient_steps=1)
+                    self.model.train(batch_size=self.model.batch_size, gradient_steps=self.model.gradient_steps)
 
             def _on_rollout_end(self) -> None:
-                # SB3 stores a step's transition after on_step, so NECSA's finished episodes are
+                # SB3 stores a step's transition after on_step, so the method's finished episodes are
                 # collected here, once the rollout (train_freq steps) is in the buffer
                 step = self.num_timesteps
-                if core is not None:
+                if method.logs_episodes:
                     buf = self.model.replay_buffer
-                    for rec in buf.pop_finished():
+                    for rec in method.pop_episodes(buf):
                         run.episode(dict(rec.to_dict(), step=step - (buf.n_adds - rec.added) * buf.n_envs))
                 run.advanced(step)
 
             def _on_step(self) -> bool:
-                if core is None:  # the learner's episodes, as a NECSA buffer would see them (Atari: lives)
+                if not method.logs_episodes:  # the learner's episodes, as a NECSA buffer would see them (Atari: lives)
                     rewards, dones = self.locals["rewards"], self.locals["dones"]
                     for i, (r, done) in enumerate(zip(rewards, dones, strict=True)):
                         state["open_return"][i] += float(r)
@@ -268,8 +255,7 @@ class SB3Backbone:
         if model._last_original_obs is not None:
             arrays["last_original_obs"] = np.asarray(model._last_original_obs)
         synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
-        if self.core is not None:
-            self.core.save(directory / "necsa_memory.npz")
+        self.method.save(directory)
         state = {
             "version": CHECKPOINT_VERSION,
             "num_timesteps": int(model.num_timesteps),
@@ -309,8 +295,7 @@ class SB3Backbone:
         eval_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("eval_env/")]}
         model._last_episode_starts = np.zeros(model.n_envs, dtype=bool)
         _restore_buffer(model.replay_buffer, arrays, state["buffer"]["pos"], state["buffer"]["full"])
-        if self.core is not None:
-            self.core.load_memory(directory / "necsa_memory.npz")
+        self.method.restore(directory)
         model.num_timesteps = state["num_timesteps"]
         model._episode_num = state["episode_num"]
         model._n_updates = state["n_updates"]

@@ -1,7 +1,8 @@
 """Sweeps: a grid of ordinary ``necsa train`` runs, on local worker processes or as Ray tasks.
 
 A sweep is a list of :class:`~necsa.experiments.train.TrainConfig`, one per run directory
-``OUT/ENV-[necsa-]ALGO[-key=value ...]-SEED`` (the ``--set`` settings are in the name). Running a
+``OUT/ENV-[METHOD-]ALGO[-key=value ...]-SEED`` (the ``--set`` settings are in the name; the plain
+backbone, method ``none``, has no method part). Running a
 sweep again skips finished runs (``summary.json``), resumes interrupted ones from their checkpoints
 and starts the rest, so a killed sweep is continued by running the same command. A run that fails
 keeps its traceback in ``RUN/error.txt`` and does not stop the others. Each run holds an exclusive
@@ -28,10 +29,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from necsa.experiments import registry
+from necsa.experiments.config import config_from_record
 from necsa.experiments.lock import RunBusy, run_lock
 from necsa.experiments.train import (
     BOOKKEEPING,
-    NECSA_ONLY,
     RESUME_OVERRIDES,
     TrainConfig,
     is_finished,
@@ -43,7 +45,6 @@ from necsa.experiments.train import (
 from necsa.io import atomic_write
 
 __all__ = [
-    "NECSA_ONLY",
     "SWEEP_FIXED",
     "SWEEP_KEYS",
     "SweepResult",
@@ -148,7 +149,8 @@ def _typed(name: str, type_: str, text: str) -> Any:
 
 # the keys of a sweep file besides [set] and [fixed] (``necsa sweep --file``), with what each holds
 SWEEP_KEYS = {
-    "env": "a task or a list of tasks", "algo": "a backbone or a list of them", "necsa": "on, off or a list of both",
+    "env": "a task or a list of tasks", "algo": "a backbone or a list of them",
+    "method": "a method or a list of them (necsa, emac, none...)", "necsa": "on, off or a list of both (method)",
     "seeds": "a text like 0-4 or a list of integers", "out": "a directory", "workers": "an integer",
     "ray": "a Ray address", "set": "a table of settings to cross", "fixed": "a table of settings for every run",
 }  # fmt: skip
@@ -156,7 +158,7 @@ SWEEP_FIXED = ("steps", "eval_every", "eval_episodes", "learning_starts", "check
 
 
 def load_sweep_file(path: str | os.PathLike) -> dict[str, Any]:
-    """A sweep TOML file, checked: ``env``/``algo``/``necsa`` as lists, ``seeds`` as a list of integers,
+    """A sweep TOML file, checked: ``env``/``algo``/``method``/``necsa`` as lists, ``seeds`` as a list of integers,
     ``set`` as a dict of value lists, ``fixed`` (with the top-level :data:`SWEEP_FIXED` keys) as a dict;
     a ValueError names the file, the key and what it should hold."""
     import tomllib
@@ -175,7 +177,7 @@ def load_sweep_file(path: str | os.PathLike) -> dict[str, Any]:
         return ValueError(f"{path}: {key} = {spec[key]!r}: give {what or SWEEP_KEYS[key]}")
 
     out: dict[str, Any] = {}
-    for key in ("env", "algo", "necsa"):
+    for key in ("env", "algo", "method", "necsa"):
         if key in spec:
             v = [spec[key]] if isinstance(spec[key], str | bool) else spec[key]
             if not isinstance(v, list) or not v or not all(isinstance(e, str | bool) for e in v):
@@ -215,15 +217,18 @@ def load_sweep_file(path: str | os.PathLike) -> dict[str, Any]:
 def check_setting_name(name: str, where: str, fixed: bool = False) -> None:
     """A ValueError naming ``where`` unless ``name`` is a setting a sweep may cross (``--set``), or with
     ``fixed``, give every run (``[fixed]``: also ``device``, ``threads``, ``quiet``); never env, algo,
-    necsa, seed or out, which the sweep sets."""
+    method, necsa, seed or out, which the sweep sets."""
     types = _field_types()
-    if name in ("algo", "necsa", "seed"):
+    if name in ("algo", "method", "necsa", "seed"):
         key = "seeds" if name == "seed" else name
         raise ValueError(f"{where}: use --{key} (or {key} in a sweep file) for that")
-    barred = {"env", "algo", "necsa", "seed", "out"} | (set() if fixed else set(BOOKKEEPING))
+    barred = {"env", "algo", "method", "necsa", "seed", "out"} | (set() if fixed else set(BOOKKEEPING))
     if name not in types or name in barred:
         known = ", ".join(sorted(set(types) - barred))
         raise ValueError(f"{where}: unknown setting {name!r}; known: {known}")
+
+
+_METHOD_SETTINGS = {k for m in registry.METHODS.values() for k in m.settings}  # settings some method owns
 
 
 def _fmt(v: Any) -> str:
@@ -235,10 +240,11 @@ def _fmt(v: Any) -> str:
 
 
 def run_name(config: TrainConfig, named: Sequence[str]) -> str:
-    """``ENV-[necsa-]ALGO[-key=value ...]-SEED``, with the ``--set`` settings that apply to the run."""
-    parts = [config.env.replace("/", "_"), f"necsa-{config.algo}" if config.necsa else config.algo]
+    """``ENV-[METHOD-]ALGO[-key=value ...]-SEED``, with the ``--set`` settings that apply to the run."""
+    parts = [config.env.replace("/", "_"), config.tag]
+    own = set(registry.method(config.method).settings)
     for k in named:
-        if config.necsa or k not in NECSA_ONLY:
+        if k in own or k not in _METHOD_SETTINGS:
             parts.append(f"{k}={_fmt(getattr(config, k))}")
     parts.append(str(config.seed))
     return "-".join(parts)
@@ -247,18 +253,22 @@ def run_name(config: TrainConfig, named: Sequence[str]) -> str:
 def expand(
     out: str | os.PathLike,
     envs: Sequence[str],
-    algos: Sequence[str] = ("td3",),
-    necsa: Sequence[bool] = (True, False),
+    algos: Sequence[str] | None = None,
+    methods: Sequence[str] = ("necsa", "none"),
     seeds: Sequence[int] = (0,),
     grid: dict[str, list[Any]] | None = None,
     **fixed: Any,
 ) -> list[TrainConfig]:
-    """All runs of a sweep, in an order that puts NECSA and its baseline for one seed side by side.
+    """All runs of a sweep, in an order that puts the methods of one seed side by side.
 
-    ``grid`` maps settings to the values to cross (``--set``); ``fixed`` are settings for every run
-    (``steps``, ``eval_every``...). NECSA-only settings are not crossed for the baseline runs.
+    ``algos``: the backbones (None: each method's own, ``registry``'s ``default_algo``);
+    ``methods``: ``necsa``, ``emac``, ``none`` (the plain backbone)... ``grid`` maps settings to the
+    values to cross (``--set``); ``fixed`` are settings for every run (``steps``, ``eval_every``...).
+    A method's own settings are crossed for its runs only (a baseline is shared by NECSA's settings).
     Every config is validated here, so a bad value fails before any run starts.
     """
+    for m in methods:
+        registry.method(m)  # an unknown method fails here, naming the known ones
     grid = dict(grid or {})
     for k in list(grid):
         check_setting_name(k, f"--set {k}")
@@ -266,24 +276,26 @@ def expand(
         check_setting_name(k, f"setting {k}", fixed=True)
     names = sorted(grid)
     configs: dict[str, TrainConfig] = {}
-    for env, algo in itertools.product(envs, algos):
+    for env, algo in itertools.product(envs, algos or [None]):
         for values in itertools.product(*(grid[k] for k in names)):
-            for seed, on in itertools.product(seeds, necsa):
-                settings = dict(fixed, env=env, algo=algo, seed=seed, necsa=on)
-                settings.update({k: v for k, v in zip(names, values, strict=True) if on or k not in NECSA_ONLY})
+            for seed, m in itertools.product(seeds, methods):
+                own = set(registry.method(m).settings)
+                settings = dict(fixed, env=env, algo=algo, seed=seed, method=m)
+                settings.update(
+                    {k: v for k, v in zip(names, values, strict=True) if k in own or k not in _METHOD_SETTINGS}
+                )
                 config = TrainConfig(**settings).resolved()
                 name = run_name(config, names)
                 config.out = str(Path(out) / name)
-                configs.setdefault(name, config)  # a baseline is shared by the NECSA settings
+                configs.setdefault(name, config)  # a baseline is shared by the methods' settings
     check_buildable(configs.values())
     return list(configs.values())
 
 
 def check_buildable(configs: Iterable[TrainConfig]) -> None:
-    """Make each task's env once and each NECSA run's core, so that a task that does not exist or a
-    setting only the core can judge (bounds, epsilon's range...) fails before any run starts."""
+    """Make each task's env once and each run's method (NECSA's core), so that a task that does not
+    exist or a setting only the method can judge (bounds, epsilon's range...) fails before any run starts."""
     from necsa.experiments.envs import check_env_id, check_vector_spaces, is_atari, is_dmc, make_env
-    from necsa.experiments.train import build_core
 
     envs: dict[str, Any] = {}
     try:
@@ -293,11 +305,10 @@ def check_buildable(configs: Iterable[TrainConfig]) -> None:
                 envs[c.env] = None if is_atari(c.env) or is_dmc(c.env) else make_env(c.env)
                 if envs[c.env] is not None:
                     check_vector_spaces(envs[c.env], c.env, c.algo)
-            if c.necsa:
-                try:
-                    build_core(c, envs[c.env])
-                except ValueError as e:
-                    raise ValueError(f"{Path(c.out).name}: {e}") from None
+            try:
+                registry.load(registry.method(c.method).target)(c, envs[c.env])
+            except ValueError as e:
+                raise ValueError(f"{Path(c.out).name}: {e}") from None
     finally:
         for env in envs.values():
             if env is not None:
@@ -341,9 +352,7 @@ def _config_json(config: TrainConfig) -> str:
 
 
 def _config_from_json(text: str) -> TrainConfig:
-    d = json.loads(text)
-    d["hidden_sizes"] = tuple(d["hidden_sizes"])
-    return TrainConfig(**d)
+    return config_from_record(json.loads(text))
 
 
 def _die_with_parent() -> None:

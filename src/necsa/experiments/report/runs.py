@@ -14,18 +14,18 @@ import math
 import os
 import warnings
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from necsa.experiments.train import NECSA_ONLY
+from necsa.experiments import registry
 
 __all__ = [
-    "ALGO_NAMES",
     "NOT_METHOD",
-    "NECSA_ONLY_SET",
+    "foreign_settings",
     "Run",
     "DIAGNOSTICS",
     "episode_diagnostics",
@@ -47,7 +47,10 @@ __all__ = [
 NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "device", "checkpoint_every", "eval_episodes", "eval_every"}
 
 
-NECSA_ONLY_SET = set(NECSA_ONLY)
+def foreign_settings(method: str) -> set[str]:
+    """The settings that other methods own and a run of ``method`` does not read (registry ``settings``)."""
+    own = set(registry.method(method).settings)
+    return {k for m in registry.METHODS.values() for k in m.settings} - own
 
 
 @dataclass
@@ -169,7 +172,7 @@ def _recorded_config(run_dir: Path) -> dict[str, Any]:
     """A run's settings as this version resolves them: runs recorded before a setting existed get its default."""
     import dataclasses
 
-    from necsa.experiments.train import load_config
+    from necsa.experiments.config import load_config
 
     config = dataclasses.asdict(load_config(run_dir))  # checks the file, naming it when it is damaged
     raw = json.loads((run_dir / "config.json").read_text())
@@ -178,13 +181,15 @@ def _recorded_config(run_dir: Path) -> dict[str, Any]:
     return config
 
 
-def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list[Run]:
-    """Every run directory under ``root`` (``root`` itself may be one)."""
-    root = Path(root)
-    if not root.exists():
-        raise ValueError(f"{root} does not exist")
+def load_runs(root: str | os.PathLike | Sequence[str | os.PathLike], include_unfinished: bool = False) -> list[Run]:
+    """Every run directory under ``root`` (``root`` itself may be one), or under each of several roots."""
+    roots = [Path(root)] if isinstance(root, str | os.PathLike) else [Path(r) for r in root]
+    for r in roots:
+        if not r.exists():
+            raise ValueError(f"{r} does not exist")
     runs = []
-    for cfg in sorted(root.rglob("config.json")):
+    found = sorted({c.resolve(): c for r in roots for c in r.rglob("config.json")}.values())
+    for cfg in found:
         d = cfg.parent
         if not (d / "eval.csv").exists():
             continue
@@ -204,7 +209,7 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
             episodes = read_rows(d / "episodes.csv", live=not finished)
             g = [float(r["raw_return"]) for r in episodes if int(r[unit]) <= starts]
             random_return = float(np.mean(g)) if g else math.nan
-            if config.get("necsa", True):
+            if config["method"] == "necsa":
                 diagnostics = episode_diagnostics([r for r in episodes if int(r[unit]) > starts])
         runs.append(
             Run(
@@ -220,18 +225,20 @@ def load_runs(root: str | os.PathLike, include_unfinished: bool = False) -> list
             )
         )
     if not runs:
-        raise ValueError(f"no finished runs under {root} (a run directory holds config.json, eval.csv, summary.json)")
+        raise ValueError(
+            f"no finished runs under {', '.join(map(str, roots))} "
+            "(a run directory holds config.json, eval.csv, summary.json)"
+        )
     check_distinct(runs)
     method_labels(runs)
     return runs
 
 
 def run_identity(config: dict[str, Any]) -> str:
-    """What makes a run itself: its task, seed and every setting that changes what is learned (a
-    baseline's NECSA settings aside), as canonical JSON. Where it ran, how often it was evaluated
-    or checkpointed and its library versions are not part of it."""
-    necsa = config.get("necsa", True)
-    ignored = (NOT_METHOD - {"env", "seed"}) | {"necsa_core", "versions"} | (set() if necsa else NECSA_ONLY_SET)
+    """What makes a run itself: its task, seed, method and every setting that changes what is
+    learned (other methods' settings aside), as canonical JSON. Where it ran, how often it was
+    evaluated or checkpointed and its library versions are not part of it."""
+    ignored = (NOT_METHOD - {"env", "seed"}) | {"necsa_core", "versions"} | foreign_settings(config["method"])
     return json.dumps({k: v for k, v in config.items() if k not in ignored}, sort_keys=True)
 
 
@@ -266,27 +273,25 @@ def fmt_value(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
-# how the papers write each backbone's name
-ALGO_NAMES = {"td3": "TD3", "ddpg": "DDPG", "dqn": "DQN", "rainbow": "Rainbow", "drqv2": "DrQ-v2"}
-
-
 def kind_of(config: dict) -> str:
-    algo = ALGO_NAMES.get(str(config["algo"]), str(config["algo"]).upper())
-    return f"NECSA-{algo}" if config.get("necsa", True) else algo
+    """A run's method and backbone as papers write them: ``NECSA-TD3``, ``EMAC-DDPG``, ``TD3``."""
+    return registry.display_name(config["method"], str(config["algo"]))
 
 
 def method_labels(runs: list[Run]) -> None:
-    """Set each run's ``label``: its kind (``NECSA-TD3``, ``TD3``) plus the settings that set it apart.
+    """Set each run's ``label``: its kind (``NECSA-TD3``, ``EMAC-DDPG``, ``TD3``) plus the settings that
+    set it apart (never pooling two methods or backbones: the kind is in every label).
 
     A setting that varies among the runs of a kind is shown where it differs from ``necsa train``'s
     default, or on every run when none of them has the default: ``NECSA-TD3 (order=1)``.
     """
     import dataclasses
 
-    from necsa.experiments.train import TrainConfig
+    from necsa.experiments.config import TrainConfig
 
     def defaults(r: Run) -> dict[str, str]:  # what `necsa train` would use for this task and backbone
-        d = dataclasses.asdict(TrainConfig(env=r.env, algo=r.config["algo"], steps=r.config["steps"]).resolved())
+        c = r.config
+        d = dataclasses.asdict(TrainConfig(env=r.env, algo=c["algo"], method=c["method"], steps=c["steps"]).resolved())
         d["hidden_sizes"] = list(d["hidden_sizes"])
         return {k: json.dumps(v) for k, v in d.items()}
 
@@ -294,12 +299,11 @@ def method_labels(runs: list[Run]) -> None:
     for r in runs:
         kinds[kind_of(r.config)].append(r)
     for kind, group in kinds.items():
-        necsa = group[0].config.get("necsa", True)
         keys = sorted(
             {k for r in group for k in r.config}
             - NOT_METHOD
-            - {"necsa_core", "versions", "necsa", "algo"}
-            - (set() if necsa else NECSA_ONLY_SET)
+            - {"necsa_core", "versions", "method", "algo"}
+            - foreign_settings(group[0].config["method"])
         )
         varying = [k for k in keys if len({json.dumps(r.config.get(k)) for r in group}) > 1]
         at_default = {k: any(json.dumps(r.config.get(k)) == defaults(r).get(k) for r in group) for k in varying}

@@ -1,0 +1,88 @@
+"""The method interface; :class:`Method` itself is the plain backbone (``--method none``).
+
+A run builds its method once, ``Method(config, env)`` (``env``: a probe of the task for state-vector
+backbones, None for pixel ones), and hands it to the backbone and the run layer, which call:
+
+- when the learner is built: :meth:`Method.sb3_buffer` (the replay buffer class and its arguments),
+  :meth:`Method.learner_hooks` (how the critic's target and loss change; None: SB3's own) or
+  :meth:`Method.sb3_learner` (a learner of its own: GEM's), then :meth:`Method.attach` with the
+  built model;
+- as it trains: :meth:`Method.pop_episodes` (when :attr:`Method.logs_episodes`: the method's buffer
+  reports finished episodes, with its diagnostics; otherwise the backbone logs them from the env),
+  :meth:`Method.progress` (the progress bar's extra fields), :meth:`Method.scalars` (TensorBoard),
+  :meth:`Method.advanced` after each chunk of stored steps;
+- in checkpoints: :meth:`Method.save` / :meth:`Method.restore` for the method's state outside the
+  backbone's (NECSA's memory); state kept in the replay buffer goes with the buffer;
+- at the end: :meth:`Method.finish` (files for the run directory, fields for ``summary.json``).
+
+Backbones that integrate NECSA into their own buffers (Rainbow, DrQ-v2) read :attr:`Method.core`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:
+    from necsa import Necsa
+    from necsa.adapters.record import EpisodeRecord
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.learners import LearnerHooks
+
+__all__ = ["Method"]
+
+
+class Method:
+    """The plain backbone: every hook does nothing (the base of every method)."""
+
+    name: ClassVar[str] = "none"
+    logs_episodes: ClassVar[bool] = False  # True: episodes come from pop_episodes, not from the env
+    core: Necsa | None = None  # NECSA's core (NecsaMethod only)
+
+    def __init__(self, config: TrainConfig, env: Any = None) -> None:
+        self.config = config
+
+    def record(self) -> dict[str, Any]:
+        """Fields the run's ``config.json`` gains (NECSA: the core's settings)."""
+        return {}
+
+    def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
+        """The SB3 replay buffer class and its keyword arguments; ``(None, {})``: SB3's own."""
+        return None, {}
+
+    def sb3_learner(self) -> tuple[type, dict[str, Any]] | None:
+        """A learner class replacing SB3's TD3 and its extra arguments (``policy``: the policy class,
+        ``policy_kwargs``); None: the hooked TD3/DDPG of ``learners.py``."""
+        return None
+
+    def learner_hooks(self) -> LearnerHooks | None:
+        """How the critic's target and loss change (TD3, DDPG); None: SB3's TD3/DDPG unchanged."""
+        return None
+
+    def attach(self, model: Any) -> None:
+        """Called once with the built SB3 model (features, value functions, counters)."""
+
+    def pop_episodes(self, buffer: Any) -> list[EpisodeRecord]:
+        """The episodes the method's buffer finished since the last call (when :attr:`logs_episodes`)."""
+        return []
+
+    def progress(self) -> dict[str, Any]:
+        """Extra fields for the progress bar."""
+        return {}
+
+    def scalars(self, row: dict[str, Any]) -> dict[str, float]:
+        """TensorBoard scalars of one logged episode row."""
+        return {}
+
+    def advanced(self, run_dir: Path, state: dict[str, Any]) -> None:
+        """After each chunk of env steps is stored (``state``: the run's bookkeeping, checkpointed)."""
+
+    def save(self, directory: Path) -> None:
+        """Write the method's own state into a checkpoint directory (safe formats)."""
+
+    def restore(self, directory: Path) -> None:
+        """Read what :meth:`save` wrote."""
+
+    def finish(self, run_dir: Path) -> dict[str, Any]:
+        """Write the method's final files into the run directory; return fields for ``summary.json``."""
+        return {"patterns": 0}

@@ -1,0 +1,225 @@
+"""EMAC (Kuznetsov & Filchenkov, IJCAI 2021) as its authors' code runs it (schatty/EMAC, HEAD 4efeed7).
+
+Read from their ``models/EMAC.py``, ``models/mem.py`` and ``models/utils.py`` (file:line readings in
+``shared/research/emac_gem.md``, section 1):
+
+- **Base**: DDPG (one 256-256 critic and actor, actor updated every step, tau 0.005, Adam lr 1e-3,
+  batch 256, exploration N(0, 0.1 max_action), gamma 0.99): ``--method emac`` runs on ``--algo
+  ddpg`` by default. ``--algo td3`` is this project's port (the memory term on each twin critic,
+  TD3's lr 3e-4), labelled ``EMAC-TD3 (port)``: the authors never ran it.
+- **Memory**: key ``W^T [s; a]`` with ``W`` of shape ``(ds + da, 4)``, entries N(0, 1), drawn once per
+  seed; value ``G``, the discounted return from that step to the episode's end (gamma 0.99, at most
+  1000 terms, not bootstrapped); one entry per visited (s, a), written when its episode ends, never
+  updated. Here the memory is the replay buffer's entries (``EmacReplayBuffer``, from
+  :func:`emac_buffer_class`): like theirs, a transition reaches the buffer and the memory together,
+  at its episode's end, so every sampled transition is in the memory; their capacity is the run's
+  steps and nothing is evicted, as here while ``buffer_size`` >= ``steps`` (the default 1M).
+- **Lookup**: the ``k`` nearest keys by L2 (exact, a k-d tree: ``scipy.spatial.cKDTree``, rebuilt
+  when an episode is written), softmin weights ``w_j = exp(-d_j) / sum_l exp(-d_l)``,
+  ``Q_mem = sum_j w_j G_j``. The sampled transition's own key is in the memory (distance 0), so
+  ``Q_mem`` is mostly its own return: the term works as a Monte-Carlo regulariser.
+- **Critic loss**: ``(1 - alpha) MSE(Q, y_TD) + alpha MSE(Q, Q_mem)`` (:class:`EmacHooks`).
+- **Prioritised replay** (``emac_beta`` > 0): ``p_i`` proportional to ``(G_i + |min G|)^beta`` when
+  the smallest return is negative, else ``G_i^beta``, recomputed as each episode is written, no
+  importance weights; it switches on once the learner's gradient-step counter reaches the start
+  steps (about twice the start steps in env steps), as their counter does.
+- **Per task** (their scripts, :data:`EMAC_TASKS`): alpha, k, beta and the random start steps of the
+  published curves (3000 on Hopper and Walker2d, 1000 elsewhere).
+
+One choice differs from their code by default and is a setting: their buffer marks the time-limit
+step terminal, so TD targets are not bootstrapped there; ``necsa`` keeps SB3's handling (bootstrap
+at a truncation) unless ``--timeout-terminal`` is given. Their keys were float16 on the GPU (float32
+when the curves were made); here they are float64.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from necsa.experiments.methods.base import Method
+
+if TYPE_CHECKING:
+    from necsa.experiments.config import TrainConfig
+
+__all__ = ["EMAC_TASKS", "EmacHooks", "EmacMethod", "emac_buffer_class", "emac_defaults", "memory_returns"]
+
+MC_GAMMA = 0.99  # their returns' discount, fixed in their buffer (not --gamma)
+MC_HORIZON = 1000  # the most terms a return sums (their max episode length)
+
+# task -> (alpha, k, beta, random start steps): their scripts/<Task>/train_EMAC.sh and the start steps of
+# the published curves (research note 1.5); other tasks get their defaults (0.1, 2, no prioritisation, 1000)
+EMAC_TASKS: dict[str, tuple[float, int, float, int]] = {
+    "Hopper": (0.05, 2, 0.1, 3000),
+    "Walker2d": (0.1, 2, 0.5, 3000),
+    "Swimmer": (0.15, 1, 0.1, 1000),
+    "InvertedPendulum": (0.1, 2, 0.5, 1000),
+}
+EMAC_DEFAULT = (0.1, 2, 0.0, 1000)
+
+
+def emac_defaults(env: str, algo: str) -> dict[str, Any]:
+    """The authors' settings for a task (registry ``defaults``): memory settings, start steps and,
+    on their DDPG base, its optimiser (lr 1e-3); the TD3 port keeps TD3's lr."""
+    alpha, k, beta, starts = EMAC_TASKS.get(env.split("/")[-1].split("-")[0], EMAC_DEFAULT)
+    out: dict[str, Any] = dict(emac_alpha=alpha, emac_k=k, emac_beta=beta, learning_starts=starts, batch_size=256)
+    if algo == "ddpg":
+        out["learning_rate"] = 1e-3  # PyTorch's Adam default: their EMAC passes no lr
+    return out
+
+
+def memory_returns(rewards: np.ndarray, gamma: float = MC_GAMMA, horizon: int = MC_HORIZON) -> np.ndarray:
+    """``G_i = sum_{j < min(T - i, horizon)} gamma^j r_{i+j}`` for every step of one episode (their buffer's)."""
+    r = np.asarray(rewards, dtype=np.float64)
+    g = np.zeros(len(r))
+    # reverse recursion with the horizon cut: G_i = r_i + gamma G_{i+1} - gamma^horizon r_{i+horizon}
+    acc = 0.0
+    cut = gamma**horizon
+    for i in range(len(r) - 1, -1, -1):
+        acc = r[i] + gamma * acc
+        if i + horizon < len(r):
+            acc -= cut * r[i + horizon]
+        g[i] = acc
+    return g
+
+
+@functools.cache
+def emac_buffer_class() -> type:
+    """``EmacReplayBuffer``, built on first use (it subclasses SB3's buffer: this module is imported
+    without SB3 when a report resolves an EMAC run's settings)."""
+    from necsa.experiments.learners import WholeEpisodeReplayBuffer
+
+    class EmacReplayBuffer(WholeEpisodeReplayBuffer):
+        """Whole episodes, each entry with its memory key and return (their ``EpisodicReplayBuffer``).
+
+        An episode is written at its end: transitions, keys ``W^T [s; a]`` and returns together.
+        :meth:`memory_values` is the kNN lookup of the last sampled batch; :meth:`sample` draws by
+        the return priorities once the learner's gradient steps (``updates()``) reach ``prioritize_after``.
+        """
+
+        checkpoint_fields = ("keys", "returns")
+
+        def __init__(self, buffer_size, observation_space, action_space, device="auto", n_envs=1,
+                     optimize_memory_usage=False, handle_timeout_termination=True, *, projection: np.ndarray,
+                     beta: float = 0.0, prioritize_after: int = 0) -> None:  # fmt: skip
+            super().__init__(buffer_size, observation_space, action_space, device, n_envs,
+                             optimize_memory_usage, handle_timeout_termination)  # fmt: skip
+            self.projection = np.asarray(projection, dtype=np.float64)
+            self.keys = np.zeros((self.buffer_size, self.projection.shape[1]))
+            self.returns = np.zeros(self.buffer_size)
+            self.beta, self.prioritize_after = float(beta), int(prioritize_after)
+            self.updates = lambda: 0  # the learner's gradient steps (EmacMethod.attach)
+            self._tree = None
+            self._cdf: np.ndarray | None = None
+
+        def write_episode(self, steps) -> None:
+            """The transitions, their keys and returns, then the tree and the priorities."""
+            x = np.stack([np.concatenate([np.asarray(s[0], np.float64).reshape(-1),
+                                          np.asarray(s[2], np.float64).reshape(-1)]) for s in steps])  # fmt: skip
+            keys, g = x @ self.projection, memory_returns(self.rewards_of(steps))
+            for step, key, ret in zip(steps, keys, g, strict=True):
+                self.keys[self.pos], self.returns[self.pos] = key, ret
+                self.store(step)
+            self._index()
+
+        def _index(self) -> None:
+            from scipy.spatial import cKDTree
+
+            n = self.size
+            self._tree = cKDTree(self.keys[:n], balanced_tree=False, compact_nodes=False) if n else None
+            self._cdf = None
+            if self.beta > 0 and n:
+                g = self.returns[:n]
+                low = float(g.min())
+                p = (g + abs(low)) ** self.beta if low < 0 else g**self.beta
+                total = float(p.sum())
+                self._cdf = np.cumsum(p) / total if total > 0 and np.isfinite(total) else None
+
+        def sample(self, batch_size: int, env=None):
+            if self.size == 0:
+                raise ValueError(
+                    "EMAC's buffer holds finished episodes only and none has ended yet: raise --learning-starts"
+                )
+            if self._cdf is not None and self.updates() >= self.prioritize_after:
+                u = np.random.random(batch_size)  # noqa: NPY002 (SB3's buffers draw from the global RNG)
+                inds = np.minimum(np.searchsorted(self._cdf, u, side="right"), self.size - 1)
+                return self._get_samples(inds, env=env)
+            return super().sample(batch_size, env=env)
+
+        def memory_values(self, k: int, batch_inds: np.ndarray | None = None) -> np.ndarray:
+            """``Q_mem`` of the entries ``batch_inds`` (default: the last sampled batch), shape ``(B,)``."""
+            inds = self.last_batch if batch_inds is None else np.asarray(batch_inds)
+            k = min(k, self.size)
+            d, j = self._tree.query(self.keys[inds], k=k)
+            d, j = d.reshape(len(inds), k), j.reshape(len(inds), k)
+            w = np.exp(-(d - d.min(axis=1, keepdims=True)))  # softmin, shifted: the same weights, no underflow
+            return (w * self.returns[j]).sum(axis=1) / w.sum(axis=1)
+
+        def restore_extra(self, arrays: dict[str, np.ndarray]) -> None:
+            super().restore_extra(arrays)
+            self._index()
+
+    return EmacReplayBuffer
+
+
+class EmacHooks:
+    """The critic loss ``sum over critics of (1 - alpha) MSE(Q, y_TD) + alpha MSE(Q, Q_mem)``."""
+
+    def __init__(self, alpha: float, k: int) -> None:
+        self.alpha, self.k = float(alpha), int(k)
+        self.buffer = None  # EmacReplayBuffer (EmacMethod.attach)
+
+    def critic_target(self, data, target_q):
+        return target_q
+
+    def critic_loss(self, data, current_q, target_q):
+        import torch
+        import torch.nn.functional as F
+
+        q_mem = torch.as_tensor(self.buffer.memory_values(self.k), dtype=target_q.dtype, device=target_q.device)
+        q_mem = q_mem.reshape(target_q.shape)
+        a = self.alpha
+        return sum((1 - a) * F.mse_loss(q, target_q) + a * F.mse_loss(q, q_mem) for q in current_q)
+
+
+class EmacMethod(Method):
+    """EMAC's memory and loss on SB3's DDPG (the authors') or TD3 (our port); see the module docstring."""
+
+    name: ClassVar[str] = "emac"
+
+    def __init__(self, config: TrainConfig, env: Any = None) -> None:
+        super().__init__(config, env)
+        if env is None:
+            raise ValueError("--method emac needs a state-vector task (MuJoCo)")
+        for name, lo in (("emac_alpha", 0.0), ("emac_beta", 0.0)):
+            v = getattr(config, name)
+            if not (lo <= v and (name != "emac_alpha" or v <= 1)):
+                raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1] (alpha) or >= 0 (beta), got {v}")
+        if config.emac_k < 1 or config.emac_key_dim < 1:
+            raise ValueError(f"--emac-k and --emac-key-dim must be >= 1, got {config.emac_k}, {config.emac_key_dim}")
+        dim = int(np.prod(env.observation_space.shape)) + int(np.prod(env.action_space.shape))
+        self.projection = np.random.default_rng(config.seed).standard_normal((dim, config.emac_key_dim))
+        self.hooks = EmacHooks(config.emac_alpha, config.emac_k)
+        self.buffer = None
+
+    def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
+        c = self.config
+        return emac_buffer_class(), dict(
+            projection=self.projection, beta=c.emac_beta, prioritize_after=c.learning_starts
+        )
+
+    def learner_hooks(self) -> EmacHooks:
+        return self.hooks
+
+    def attach(self, model: Any) -> None:
+        self.buffer = model.replay_buffer
+        self.buffer.updates = lambda: model._n_updates
+        self.hooks.buffer = self.buffer
+
+    def progress(self) -> dict[str, Any]:
+        return {"memory": self.buffer.size if self.buffer is not None else 0}
+
+    def finish(self, run_dir) -> dict[str, Any]:
+        return {"patterns": 0, "memory": int(self.buffer.size)}
