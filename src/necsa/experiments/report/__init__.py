@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,26 +45,32 @@ __all__ = [
 
 
 def write_report(
-    root: str | os.PathLike,
+    root: str | os.PathLike | Sequence[str | os.PathLike],
     out: str | os.PathLike,
     at: list[int] = (),
     normalize: str = "anchors",
     reps: int = 2000,
     include_unfinished: bool = False,
+    against: str | None = None,
 ) -> dict[str, Any]:
-    """Read the runs under ``root`` and write ``report.md``, ``report.json`` and the PNGs into ``out``."""
+    """Read the runs under ``root`` (a directory, or several: run directories or directories of them)
+    and write ``report.md``, ``report.json`` and the PNGs into ``out``. ``against``: a method's label
+    (``TD3``): the probabilities of improvement are of every other method against it (default: of
+    each method on a backbone against the plain backbone)."""
     runs = load_runs(root, include_unfinished=include_unfinished)
+    if not isinstance(root, str | os.PathLike):
+        root = ", ".join(str(r) for r in root)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     at = list(at)
     cells = summarize(runs, at)
     figures = plot_curves(runs, out, reps=reps)
     scores, tasks, refs = normalized_scores(runs, normalize)
-    agg = aggregates(scores, reps=reps) if scores else {}
+    agg = aggregates(scores, reps=reps, against=against) if scores else {}
     if scores:
         figures += plot_aggregates(scores, agg, out, reps=reps)
     auc_scores, _, _ = normalized_scores(runs, normalize, score="auc")
-    agg_auc = aggregates(auc_scores, reps=reps) if auc_scores else {}
+    agg_auc = aggregates(auc_scores, reps=reps, against=against) if auc_scores else {}
     if auc_scores:
         figures += plot_aggregates(
             auc_scores,

@@ -66,7 +66,7 @@ def plot_aggregates(
     name: str = "aggregates",
     profile: bool = True,
 ) -> list[Path]:
-    """Interval estimates of IQM, mean and P(NECSA-X > X) in ``{name}.png``; with ``profile`` the
+    """Interval estimates of IQM, mean and the probabilities of improvement in ``{name}.png``; with ``profile`` the
     performance profile with its bands in ``performance_profile.png``.
 
     ``what`` names the normalised score in the titles (the final return, the mean over the curve).
@@ -95,7 +95,12 @@ def plot_aggregates(
         if panel == "p":
             ax.axvline(0.5, color="grey", linestyle="--", linewidth=1)
             ax.set_xlim(0.0, 1.0)
-            ax.set_title("P(NECSA-X > X)\n(95% CI)", fontsize=10)
+            against = {k.split(" > ")[1] for k in pairs}
+            own = all(k.split(" > ")[0].split(" ")[0].endswith("-" + k.split(" > ")[1]) for k in pairs)
+            title = "P(NECSA-X > X)" if own and all(k.startswith("NECSA-") for k in pairs) else "P(METHOD-X > X)"
+            if not own and len(against) == 1:
+                title = f"P(X > {next(iter(against))})"
+            ax.set_title(f"{title}\n(95% CI)", fontsize=10)
         else:
             ax.set_title(f"{panel.upper()} of the normalised\n{what} (95% CI)", fontsize=10)
         ax.grid(axis="x", alpha=0.3)
@@ -135,7 +140,7 @@ def plot_ablations(abl: list[dict[str, Any]], runs: list[Run], out: Path) -> lis
             ys = [p[name]["mean"] for p in a["points"]]
             es = [p[name]["std"] for p in a["points"]]
             ax.errorbar(np.arange(len(xs)) + offset, ys, yerr=es, fmt="o", capsize=4, label=name)
-        base = [r.final() for r in runs if r.env == a["env"] and not r.config.get("necsa", True)]
+        base = [r.final() for r in runs if r.env == a["env"] and r.config["method"] == "none"]
         if base:
             ax.axhline(float(np.mean(base)), color="grey", linestyle="--", label="baseline final")
         ax.set_xticks(range(len(xs)), xs)

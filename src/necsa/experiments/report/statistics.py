@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from necsa.experiments import registry
 from necsa.experiments.envs import is_atari
 from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, task_name
 
@@ -198,9 +199,9 @@ def normalized_scores(
             ref = TD3_REFERENCE.get(task_name(env))
             why = "no TD3 reference return (use --normalize runs)"
         else:
-            base = [r.final() for r in runs if r.env == env and not r.config.get("necsa", True)]
+            base = [r.final() for r in runs if r.env == env and r.config["method"] == "none"]
             ref = float(np.mean(base)) if base else None
-            why = "no baseline (--necsa off) runs"
+            why = "no baseline (--method none) runs"
         if ref is not None and ref <= random:  # (score - random) / (ref - random) would flip sign
             ref, why = None, f"the reference return {ref:.4g} is not above the random return {random:.4g}"
         if ref is None:
@@ -242,9 +243,13 @@ def _seed_for(seed: int, name: str) -> int:
     return (seed + zlib.crc32(name.encode())) % 2**32
 
 
-def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, Any]:
-    """IQM and mean with stratified-bootstrap 95% intervals, and P(NECSA-X > X) (rliable).
+def aggregates(
+    scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0, against: str | None = None
+) -> dict[str, Any]:
+    """IQM and mean with stratified-bootstrap 95% intervals, and probabilities of improvement (rliable).
 
+    The pairs are each method on a backbone against that backbone (``NECSA-TD3 > TD3``,
+    ``EMAC-DDPG > DDPG``), or with ``against`` (a label: ``TD3``) every other method against it.
     Each method (and each pair) is resampled with its own random state (``seed`` and its name), so
     the figures of a method are the same in every report that holds its runs.
     """
@@ -275,11 +280,16 @@ def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -
         for m in scores
     }
     pairs = {}
-    for m in scores:
-        if m.startswith("NECSA-"):
-            backbone = m.split(" ")[0].removeprefix("NECSA-")
-            if backbone in scores:
-                pairs[f"{m} > {backbone}"] = (scores[m], scores[backbone])
+    if against is not None:
+        if against not in scores:
+            raise ValueError(f"--against {against!r} is not a method of this report: give one of {', '.join(scores)}")
+        pairs = {f"{m} > {against}": (scores[m], scores[against]) for m in scores if m != against}
+    prefixes = [e.display + "-" for e in registry.METHODS.values() if e.display]
+    for m in scores if against is None else ():
+        kind = m.split(" ")[0]
+        prefix = next((p for p in prefixes if kind.startswith(p)), None)
+        if prefix is not None and kind.removeprefix(prefix) in scores:
+            pairs[f"{m} > {kind.removeprefix(prefix)}"] = (scores[m], scores[kind.removeprefix(prefix)])
     if pairs:
         p, pci = estimates(pairs, metrics.probability_of_improvement)
         out["probability_of_improvement"] = {
@@ -291,7 +301,7 @@ def aggregates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -
 def ablations(runs: list[Run]) -> list[dict[str, Any]]:
     """Groups of NECSA runs on one task that differ in exactly one setting (``ABLATION_KEYS``)."""
     out = []
-    necsa_runs = [r for r in runs if r.config.get("necsa", True)]
+    necsa_runs = [r for r in runs if r.config["method"] == "necsa"]
     for key in ABLATION_KEYS:
         buckets: dict[tuple, list[Run]] = defaultdict(list)
         for r in necsa_runs:
@@ -327,7 +337,7 @@ def visit_density(runs: list[Run], max_count: int = 10) -> list[dict[str, Any]]:
     for (env, method), group in by_method(runs).items():
         hists = []
         for r in group:
-            if not r.config.get("necsa", True):
+            if r.config["method"] != "necsa":
                 continue
             path = r.path / "necsa_memory.npz"
             if r.visits is not None and len(r.visits) == max_count:

@@ -1,0 +1,241 @@
+"""The paper's MuJoCo comparison in one harness (issue 21): EMAC, DDPG, TD3, NECSA-TD3 at 100k steps.
+
+    python benchmarks/episodic.py --runs-only             # the runs (seeds 0-4; a sweep across sessions)
+    python benchmarks/episodic.py --runs-only --seeds 0-2 # the first three seeds of every arm
+    python benchmarks/episodic.py --report-only           # the report from the committed records
+    python benchmarks/episodic.py --cost                  # cost per env step against TD3, side by side
+
+Arms, each an ordinary ``necsa sweep`` into ``--out`` (default ``benchmarks/results/runs/episodic``,
+whose records are committed), on Hopper-v5 and Walker2d-v5, 100k steps, evaluated every 5000 steps
+over 10 deterministic episodes (as the screening's stage 2):
+
+- ``emac``: EMAC as its authors' code runs it (``--method emac``: DDPG base, lr 1e-3, their alpha, k,
+  beta and random start steps per task: 3000 on both tasks), SB3's truncation handling;
+- ``ddpg``: DDPG with EMAC's settings and no memory (lr 1e-3, 3000 start steps): the paper's DDPG
+  column and the ablation that shows what EMAC's memory adds;
+- ``emac10k``: EMAC with TD3's 10k random start steps, on Hopper (the start steps differ between arms);
+- TD3 and NECSA-TD3 are the committed stage-2 records of the screening (``runs/variants``, 10k
+  start steps, seeds 0-4), read, not rerun.
+
+- ``gem``: GEM as its authors' code runs it (``--method gem``: four LayerNorm 400-300 critics, 25k
+  random start steps, a refresh of every stored episode's targets and 200 updates every 100 steps;
+  1.5-2 h a run here): run ``--arms gem --seeds 0-2`` first, 3-4 when the cores allow.
+
+Seeds are the outer loop, so every arm's seed 0 finishes before any seed 1 starts; running again skips finished runs and
+resumes the rest from their checkpoints.
+
+The report (``--report``, default ``benchmarks/results/episodic``) is ``necsa report`` over these
+runs and the stage-2 records (normalised by TD3 at 1M steps, ANCHORS; IQM and P(X > TD3) of the
+final return and of the mean over the curve) plus ``paper_table.md``/``.json``: one row per task,
+one column per method (DDPG, TD3, EMAC, GEM, NECSA), ours at 100k beside the NECSA paper's own
+numbers (its budget) and EMAC's published 100k mean (its 10 seeds; whether ours falls in its spread).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
+
+TASKS = ["Hopper-v5", "Walker2d-v5"]
+STAGE2 = Path("benchmarks/results/runs/variants")  # the screening's TD3 and NECSA-TD3 records
+ARMS = {
+    "emac": dict(tasks=TASKS, args=["--method", "emac"]),
+    "ddpg": dict(
+        tasks=TASKS,
+        args=["--method", "none", "--algo", "ddpg", "--set", "learning_rate=0.001", "--learning-starts", "3000"],
+    ),  # fmt: skip
+    "emac10k": dict(tasks=["Hopper-v5"], args=["--method", "emac", "--set", "learning_starts=10000"]),
+    "gem": dict(tasks=TASKS, args=["--method", "gem"]),
+}
+# the NECSA paper's MuJoCo table (its budget, 5 seeds; shared/ANCHORS.md): DDPG, TD3, EMAC, GEM, NECSA
+PAPER = {
+    "Hopper": {"DDPG": 1181, "TD3": 2411, "EMAC": 2348, "GEM": 1150, "NECSA": 3027},
+    "Walker2d": {"DDPG": 388, "TD3": 1756, "EMAC": 2338, "GEM": 1225, "NECSA": 3768},
+}
+# EMAC's published curves (schatty/EMAC, 10 seeds, one evaluation at the step): mean, population std
+EMAC_PUBLISHED = {"Hopper": {50_000: (685, 380), 100_000: (1377, 649)},
+                  "Walker2d": {50_000: (752, 334), 100_000: (1192, 397)}}  # fmt: skip
+COLUMNS = {"DDPG": "DDPG", "TD3": "TD3", "EMAC": "EMAC-DDPG", "GEM": "GEM-TD3", "NECSA": "NECSA-TD3"}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+    p.add_argument("--seeds", default="0-4")
+    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="benchmarks/results/runs/episodic")
+    p.add_argument("--report", default="benchmarks/results/episodic")
+    p.add_argument("--runs-only", action="store_true")
+    p.add_argument("--report-only", action="store_true")
+    p.add_argument("--cost", action="store_true", help="only the cost per gradient step (cost.json)")
+    args = p.parse_args()
+    if args.cost:
+        return write_cost(Path(args.report))
+    failed = 0
+    if not args.report_only:
+        from necsa.experiments.sweep import parse_seeds
+
+        for seed in parse_seeds(args.seeds):
+            for arm in args.arms:
+                a = ARMS[arm]
+                failed |= necsa("sweep", "--env", *a["tasks"], *a["args"], "--seeds", str(seed), "--steps",
+                                str(args.steps), "--eval-every", "5000", "--eval-episodes", "10", "--out", args.out,
+                                "--workers", str(args.workers))  # fmt: skip
+    if not args.runs_only:
+        stage2 = [d for t in TASKS for kind in ("td3", "necsa-td3") for d in sorted(STAGE2.glob(f"{t}-{kind}-[0-9]"))]
+        failed |= necsa("report", args.out, *map(str, stage2), "--out", args.report, "--against", "TD3")
+        write_paper_table(args.out, stage2, Path(args.report))
+    return 1 if failed else 0
+
+
+def write_paper_table(out: str, stage2: list[Path], report: Path) -> None:
+    """``paper_table.md``/``.json``: the paper-shaped table (module docstring)."""
+    import numpy as np
+
+    from necsa.experiments.report.runs import by_method, load_runs, task_name
+
+    runs = load_runs([out, *stage2])
+    groups = by_method(runs)
+    table: dict = {}
+    for env in sorted({e for e, _ in groups}):
+        task = task_name(env)
+        row = {}
+        for column, label in COLUMNS.items():
+            g = groups.get((env, label), [])
+            if g:
+                final = np.array([r.at(100_000) for r in g])
+                curve = np.array([float(r.returns.mean()) for r in g])
+                row[column] = {"seeds": len(g), "final_mean": float(final.mean()), "final_std": float(final.std()),
+                               "curve_mean": float(curve.mean()), "paper": PAPER.get(task, {}).get(column)}  # fmt: skip
+            else:
+                row[column] = {"seeds": 0, "paper": PAPER.get(task, {}).get(column)}
+        for label in sorted({m for e, m in groups if e == env} - set(COLUMNS.values())):
+            g = groups[(env, label)]
+            final = np.array([r.at(100_000) for r in g])
+            row[label] = {"seeds": len(g), "final_mean": float(final.mean()), "final_std": float(final.std()),
+                          "curve_mean": float(np.mean([r.returns.mean() for r in g]))}  # fmt: skip
+        emac = groups.get((env, COLUMNS["EMAC"]), [])
+        if task in EMAC_PUBLISHED and emac:
+            for step, (mean, std) in EMAC_PUBLISHED[task].items():
+                ours = float(np.mean([r.at(step) for r in emac]))
+                row[f"EMAC published {step // 1000}k"] = {"published_mean": mean, "published_std": std, "ours": ours,
+                                                          "inside_spread": abs(ours - mean) <= std}  # fmt: skip
+        table[env] = row
+    report.mkdir(parents=True, exist_ok=True)
+    (report / "paper_table.json").write_text(json.dumps(table, indent=1) + "\n")
+    md = ["| task | " + " | ".join(COLUMNS) + " |", "|---|" + "---|" * len(COLUMNS)]
+    for env, row in table.items():
+        cells = []
+        for column in COLUMNS:
+            c = row[column]
+            here = f"{c['final_mean']:.0f} +- {c['final_std']:.0f} ({c['seeds']})" if c["seeds"] else "not run"
+            cells.append(f"{here} / paper {c['paper']}" if c.get("paper") is not None else here)
+        md.append(f"| {env} | " + " | ".join(cells) + " |")
+    md.append(
+        "\nOurs: return at 100k steps, mean +- std over seeds (seeds); paper: the NECSA paper's table, its budget."
+    )
+    for env, row in table.items():
+        for key, c in row.items():
+            if key.startswith("EMAC published"):
+                md.append(f"\n{env}, {key}: {c['published_mean']} +- {c['published_std']} (10 seeds, population std); "
+                          f"ours {c['ours']:.0f} ({'inside' if c['inside_spread'] else 'outside'} "
+                          "that spread)")  # fmt: skip
+        extra = [k for k in row if k not in COLUMNS and not k.startswith("EMAC published")]
+        for k in extra:
+            c = row[k]
+            md.append(f"\n{env}, {k}: {c['final_mean']:.0f} +- {c['final_std']:.0f} ({c['seeds']} seeds)")
+    (report / "paper_table.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300) -> int:
+    """Seconds per env step of TD3, DDPG, EMAC-DDPG and GEM-TD3 on Hopper, with the buffer (the
+    methods' memories) holding ``sizes`` transitions, measured in one process, the learners
+    interleaved (so a ratio is side by side): one gradient step per env step for TD3, DDPG and EMAC;
+    for GEM one refresh of every stored episode and 200 gradient steps per 100 env steps. Also EMAC's
+    cost of writing a 1000-step episode (keys, tree, priorities) and GEM's refresh alone.
+    """
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.learners import HookedDDPG, HookedTD3
+    from necsa.experiments.methods.emac import EmacMethod
+    from necsa.experiments.methods.gem import GemMethod
+
+    torch.set_num_threads(1)
+    env = gym.make("Hopper-v5")
+    rng = np.random.default_rng(0)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    out: dict = {"gradient_steps_timed": steps, "sizes": {}}
+    for n in sizes:
+        models = {}
+        for name in ("TD3", "DDPG", "EMAC-DDPG", "GEM-TD3"):
+            kw = dict(learning_starts=0, buffer_size=max(sizes), seed=0, verbose=0)
+            arch = dict(net_arch=[256, 256])
+            if name == "EMAC-DDPG":
+                method = EmacMethod(TrainConfig(env="Hopper-v5", method="emac").resolved(), env)
+                cls, bkw = method.sb3_buffer()
+                model = HookedDDPG("MlpPolicy", env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
+                                   hooks=method.learner_hooks(), learning_rate=1e-3, batch_size=256,
+                                   policy_kwargs=arch, **kw)  # fmt: skip
+                method.attach(model)
+            elif name == "GEM-TD3":
+                method = GemMethod(TrainConfig(env="Hopper-v5", method="gem").resolved(), env)
+                cls, bkw = method.sb3_buffer()
+                learner, extra = method.sb3_learner()
+                model = learner(extra["policy"], env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
+                                policy_kwargs=extra["policy_kwargs"], batch_size=128, **kw)  # fmt: skip
+                method.attach(model)
+            else:
+                model = (HookedTD3 if name == "TD3" else HookedDDPG)("MlpPolicy", env, batch_size=256,
+                                                                     policy_kwargs=arch, **kw)  # fmt: skip
+            model._setup_learn(1, None)
+            buf = model.replay_buffer
+            commit = []
+            for start in range(0, n, 1000):  # 1000-step episodes of random data
+                for t in range(min(1000, n - start)):
+                    done = t == min(1000, n - start) - 1
+                    t0 = time.perf_counter()
+                    buf.add(rng.normal(size=(1, obs_dim)), rng.normal(size=(1, obs_dim)),
+                            rng.uniform(-1, 1, (1, act_dim)), np.array([rng.normal()]), np.array([done]),
+                            [{}])  # fmt: skip
+                    if done:
+                        commit.append(time.perf_counter() - t0)
+            models[name] = (model, commit)
+        times: dict = {k: [] for k in models}
+        refresh = []
+        for _ in range(3):  # interleaved rounds
+            for name, (model, _) in models.items():
+                t0 = time.perf_counter()
+                if name == "GEM-TD3":  # per 100 env steps: a refresh and 200 gradient steps
+                    model.train(gradient_steps=200, batch_size=128)
+                    times[name].append((time.perf_counter() - t0) / 100)
+                    t1 = time.perf_counter()
+                    model.replay_buffer.refresh(model._state_values)
+                    refresh.append(time.perf_counter() - t1)
+                else:
+                    model.train(gradient_steps=steps // 3, batch_size=model.batch_size)
+                    times[name].append((time.perf_counter() - t0) / (steps // 3))
+        per_step = {k: float(np.mean(v)) for k, v in times.items()}
+        out["sizes"][n] = {
+            "seconds_per_env_step": per_step,
+            "ratio_to_td3": {k: v / per_step["TD3"] for k, v in per_step.items()},
+            "emac_episode_write_seconds": float(np.median(models["EMAC-DDPG"][1])),
+            "gem_refresh_seconds": float(np.median(refresh)),
+        }
+        print(n, json.dumps(out["sizes"][n]), flush=True)
+    report.mkdir(parents=True, exist_ok=True)
+    (report / "cost.json").write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
