@@ -98,6 +98,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from necsa.experiments.train import resume, train
 
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    if args.no_necsa:
+        if args.method not in (None, "none"):
+            raise ValueError(f"--no-necsa is --method none: it contradicts --method {args.method} (give one of them)")
+        args.method = "none"
     if args.resume:
         given = {name: getattr(args, name) for name in fields if getattr(args, name, None) is not None}
         if args.config:
@@ -321,9 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help=cmd_train.__doc__, description=cmd_train.__doc__)
     t.add_argument("--config", help="a TOML file with the same settings (flags override it)")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run from its last checkpoint")
-    t.add_argument(
-        "--no-necsa", dest="method", action="store_const", const="none", help="the plain baseline (--method none)"
-    )
+    t.add_argument("--no-necsa", action="store_true", help="the plain baseline (--method none)")
     add_config_flags(t)
     t.set_defaults(func=cmd_train)
 

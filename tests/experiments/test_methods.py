@@ -124,6 +124,12 @@ def test_a_setting_of_another_method_is_refused(settings, message):
         TrainConfig(env="Hopper-v5", **settings).resolved()
 
 
+def test_no_necsa_and_another_method_are_refused_together(tmp_path, capsys):
+    argv = ["train", "--env", "Hopper-v5", "--no-necsa", "--method", "emac", "--out", str(tmp_path / "r")]
+    assert main(argv) == 2
+    assert "--no-necsa is --method none" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
 def test_sweep_crosses_methods_and_their_own_settings(tmp_path):
     from necsa.experiments.sweep import expand
 
