@@ -461,8 +461,9 @@ def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path):
     deadline = time.monotonic() + 120
     while latest_checkpoint(out) is None and time.monotonic() < deadline:
         time.sleep(0.05)
+    assert latest_checkpoint(out) is not None, "no checkpoint within 120 s: the interrupt would land anywhere"
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=180)  # a loaded machine (it once took over 60 s here beside 3 other runs)
     lines = [line for line in err.splitlines() if line.strip()]
     assert proc.returncode == 130 and len(lines) == 1 and "Traceback" not in err, err
     assert "interrupted" in lines[0] and "--resume" in lines[0]
