@@ -20,17 +20,10 @@ from pathlib import Path
 
 from necsa.experiments import registry
 from necsa.experiments.config import (
-    ALGOS,
     BOOKKEEPING,
-    DEVICES,
-    MEASURES,
-    METHOD_NAMES,
-    MODES,
     RESUME_OVERRIDES,
-    REVISIONS,
     TrainConfig,
     load_config,
-    parse_score_range,
     settings_diff,
 )
 from necsa.experiments.envs import check_vector_spaces, make_env
@@ -38,20 +31,13 @@ from necsa.experiments.lock import run_lock
 from necsa.experiments.methods.necsa import build_core
 
 __all__ = [
-    "ALGOS",
     "BOOKKEEPING",
-    "DEVICES",
-    "MEASURES",
-    "METHOD_NAMES",
-    "MODES",
     "RESUME_OVERRIDES",
-    "REVISIONS",
     "SWEEP_FILES",
     "TrainConfig",
     "build_core",
     "is_finished",
     "load_config",
-    "parse_score_range",
     "resume",
     "resume_locked",
     "settings_diff",
