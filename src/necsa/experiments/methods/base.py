@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
     from necsa.experiments.learners import LearnerHooks
 
-__all__ = ["Method"]
+__all__ = ["BufferMemoryMethod", "Method"]
 
 
 class Method:
@@ -86,3 +86,23 @@ class Method:
     def finish(self, run_dir: Path) -> dict[str, Any]:
         """Write the method's final files into the run directory; return fields for ``summary.json``."""
         return {"patterns": 0}
+
+
+class BufferMemoryMethod(Method):
+    """A method whose memory is its replay buffer's entries (EMAC, GEM): a state-vector task, the
+    buffer kept from :meth:`attach`, its size on the progress bar and in ``summary.json``."""
+
+    def __init__(self, config: TrainConfig, env: Any = None) -> None:
+        super().__init__(config, env)
+        if env is None:
+            raise ValueError(f"--method {self.name} needs a state-vector task (MuJoCo)")
+        self.buffer: Any = None
+
+    def attach(self, model: Any) -> None:
+        self.buffer = model.replay_buffer
+
+    def progress(self) -> dict[str, Any]:
+        return {"memory": self.buffer.size if self.buffer is not None else 0}
+
+    def finish(self, run_dir: Path) -> dict[str, Any]:
+        return {"patterns": 0, "memory": int(self.buffer.size)}

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from necsa.experiments.methods.base import Method
+from necsa.experiments.methods.base import BufferMemoryMethod
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -184,25 +184,22 @@ class EmacHooks:
         return sum((1 - a) * F.mse_loss(q, target_q) + a * F.mse_loss(q, q_mem) for q in current_q)
 
 
-class EmacMethod(Method):
+class EmacMethod(BufferMemoryMethod):
     """EMAC's memory and loss on SB3's DDPG (the authors') or TD3 (our port); see the module docstring."""
 
     name: ClassVar[str] = "emac"
 
     def __init__(self, config: TrainConfig, env: Any = None) -> None:
         super().__init__(config, env)
-        if env is None:
-            raise ValueError("--method emac needs a state-vector task (MuJoCo)")
-        for name, lo in (("emac_alpha", 0.0), ("emac_beta", 0.0)):
-            v = getattr(config, name)
-            if not (lo <= v and (name != "emac_alpha" or v <= 1)):
-                raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1] (alpha) or >= 0 (beta), got {v}")
+        if not 0 <= config.emac_alpha <= 1:
+            raise ValueError(f"--emac-alpha must be in [0, 1], got {config.emac_alpha}")
+        if not config.emac_beta >= 0:
+            raise ValueError(f"--emac-beta must be >= 0, got {config.emac_beta}")
         if config.emac_k < 1 or config.emac_key_dim < 1:
             raise ValueError(f"--emac-k and --emac-key-dim must be >= 1, got {config.emac_k}, {config.emac_key_dim}")
         dim = int(np.prod(env.observation_space.shape)) + int(np.prod(env.action_space.shape))
         self.projection = np.random.default_rng(config.seed).standard_normal((dim, config.emac_key_dim))
         self.hooks = EmacHooks(config.emac_alpha, config.emac_k)
-        self.buffer = None
 
     def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
         c = self.config
@@ -214,12 +211,6 @@ class EmacMethod(Method):
         return self.hooks
 
     def attach(self, model: Any) -> None:
-        self.buffer = model.replay_buffer
+        super().attach(model)
         self.buffer.updates = lambda: model._n_updates
         self.hooks.buffer = self.buffer
-
-    def progress(self) -> dict[str, Any]:
-        return {"memory": self.buffer.size if self.buffer is not None else 0}
-
-    def finish(self, run_dir) -> dict[str, Any]:
-        return {"patterns": 0, "memory": int(self.buffer.size)}

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from necsa.experiments.methods.base import Method
+from necsa.experiments.methods.base import BufferMemoryMethod
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -336,22 +336,19 @@ def gem_learner_class() -> type:
     return GemTD3, GemPolicy
 
 
-class GemMethod(Method):
+class GemMethod(BufferMemoryMethod):
     """GEM on SB3's TD3 (see the module docstring)."""
 
     name: ClassVar[str] = "gem"
 
     def __init__(self, config: TrainConfig, env: Any = None) -> None:
         super().__init__(config, env)
-        if env is None:
-            raise ValueError("--method gem needs a state-vector task (MuJoCo)")
         if config.gem_pairing not in PAIRINGS:
             raise ValueError(f"--gem-pairing must be one of {', '.join(PAIRINGS)}, got {config.gem_pairing!r}")
         if len(config.hidden_sizes) != 2:
             raise ValueError(
                 f"GEM's networks have two hidden layers: give two --hidden-sizes, got {config.hidden_sizes}"
             )
-        self.buffer = None
 
     def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
         return gem_buffer_class(), dict(gamma=self.config.gamma)
@@ -361,11 +358,5 @@ class GemMethod(Method):
         return learner, dict(policy=policy, policy_kwargs=dict(net_arch=list(self.config.hidden_sizes), n_critics=4))
 
     def attach(self, model: Any) -> None:
+        super().attach(model)
         model.pairing = self.config.gem_pairing
-        self.buffer = model.replay_buffer
-
-    def progress(self) -> dict[str, Any]:
-        return {"memory": self.buffer.size if self.buffer is not None else 0}
-
-    def finish(self, run_dir) -> dict[str, Any]:
-        return {"patterns": 0, "memory": int(self.buffer.size)}
