@@ -6,6 +6,7 @@ import ast
 import dataclasses
 import json
 from pathlib import Path
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from necsa.adapters.record import EpisodeRecord
 from necsa.cli import build_parser, main
 from necsa.experiments import registry
 from necsa.experiments.config import TrainConfig, config_from_record
@@ -389,3 +391,68 @@ def test_gem_run_resumes_identically(tmp_path):
     assert main(["train", "--resume", str(killed), "--quiet"]) == 0
     assert same_policy(whole / "policy.pt", killed / "policy.pt")
     assert (whole / "eval.csv").read_text() == (killed / "eval.csv").read_text()
+
+
+# ----------------------------------------------------------------------------------------- a method from outside
+class HalvedRewards(Method):
+    """A method written against the interface only (one class and one registry row): the pixel
+    backbones train on half the env's reward, and say so in episodes.csv."""
+
+    name = "halved"
+    logs_episodes = False
+    step_features = True
+    calls: ClassVar[dict] = {}
+
+    def tianshou_buffer(self, size, trunk, obs_shape, **kwargs):
+        HalvedRewards.calls["tianshou_buffer"] = (size, obs_shape, sorted(kwargs))
+        return super().tianshou_buffer(size, trunk, obs_shape, **kwargs)
+
+    def revise_episode(self, features, rewards):
+        HalvedRewards.calls.setdefault("revise_episode", []).append((features.shape, float(rewards.sum())))
+        record = EpisodeRecord.plain(float(rewards.sum()), len(rewards))
+        return rewards * 0.5, dataclasses.replace(record, revised_return=float(rewards.sum()) * 0.5)
+
+
+@pytest.fixture
+def halved(monkeypatch):
+    row = registry.MethodEntry("halved", "HALVED", f"{__name__}:HalvedRewards", ("drqv2", "rainbow"),
+                               default_algo="drqv2")  # fmt: skip
+    monkeypatch.setitem(registry.METHODS, "halved", row)
+    HalvedRewards.calls.clear()
+    return HalvedRewards.calls
+
+
+def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path, monkeypatch, halved):
+    """No backbone reads a method's internals: DrQ-v2 hands the method its episodes (the features it
+    kept as the agent acted, the raw rewards) and trains on what comes back; Rainbow takes its buffer
+    from the method."""
+    pytest.importorskip("dm_control")
+    from necsa.experiments import drqv2
+    from necsa.experiments.drqv2 import FEATURE_DIM
+
+    seen = {}
+    original = drqv2.DrQv2Backbone.train
+
+    def keep(self, run):
+        seen["b"] = self
+        return original(self, run)
+
+    monkeypatch.setattr(drqv2.DrQv2Backbone, "train", keep)
+    config = TrainConfig(env="dm_control/cartpole-balance-v0", method="halved", steps=2000, learning_starts=2000,
+                         eval_every=1000, eval_episodes=1, batch_size=8, quiet=True, device="cpu",
+                         out=str(tmp_path / "dmc"))  # fmt: skip
+    run = train(config)
+    assert [shape for shape, _ in halved["revise_episode"]] == [(500, FEATURE_DIM)] * 2
+    buf = seen["b"].buffer
+    stored = buf.has_next[: buf.size]
+    assert np.allclose(buf.reward[: buf.size][stored], 0.5 * buf.raw_reward[: buf.size][stored])
+    rows = read_csv(run / "episodes.csv")
+    assert [float(r["revised_return"]) for r in rows] == pytest.approx([0.5 * g for _, g in halved["revise_episode"]])
+    assert json.loads((run / "config.json").read_text())["method"] == "halved"
+
+    pytest.importorskip("ale_py")
+    atari = TrainConfig(env="ALE/SpaceInvaders-v5", algo="rainbow", method="halved", steps=200, learning_starts=200,
+                        buffer_size=500, eval_every=200, eval_episodes=1, quiet=True,
+                        out=str(tmp_path / "atari"))  # fmt: skip
+    train(atari)
+    assert halved["tianshou_buffer"] == (500, (4, 84, 84), ["alpha", "beta", "ignore_obs_next"])

@@ -270,7 +270,8 @@ class DrQv2Backbone:
         if config.train_freq % ACTION_REPEAT or config.learning_starts % ACTION_REPEAT:
             raise ValueError(f"DrQ-v2 counts frames in steps of {ACTION_REPEAT}: --train-freq and --learning-starts "
                              f"must be multiples of {ACTION_REPEAT}")  # fmt: skip
-        self.config, self.method, self.core = config, method, method.core  # NECSA runs in this backbone's buffer
+        self.config, self.method = config, method
+        self.keep_features = method.step_features  # NECSA abstracts each step's features as the agent acts
         self.device = _device(config.device)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
@@ -303,7 +304,7 @@ class DrQv2Backbone:
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         features = self.actor.trunk(self.encoder(self._tensor(obs[None])))
-        if explore and self.core is not None:  # NECSA abstracts each step's features as the agent acts
+        if explore and self.keep_features:
             self.episode_features.append(features[0].cpu().numpy().astype(np.float64))
         dist = self.actor.dist(features, self.std())
         if not explore:
@@ -350,17 +351,20 @@ class DrQv2Backbone:
 
     def _end_episode(self, run: Run) -> None:
         buf = self.buffer
-        if self.core is not None:
-            slots = buf.episode_slots()
+        slots = buf.episode_slots()
+        x = None
+        if self.keep_features:
             x = self.episode_features
             if len(x) < len(slots):  # resumed from a checkpoint that did not keep them: the first steps now
                 x = [*self.features(buf.stacks(slots[: len(slots) - len(x)])), *x]
-            rev = self.core.process(np.stack(x), buf.raw_reward[slots].astype(np.float64))
+            x = np.stack(x)
             self.episode_features = []
-            buf.reward[slots] = rev.revised
-            run.episode(dict(EpisodeRecord.of(rev, self.core, env=0, added=0).to_dict(), step=self.step))
+        revised = self.method.revise_episode(x, buf.raw_reward[slots].astype(np.float64))
+        if revised is None:
+            record = EpisodeRecord.plain(self.episode_return, self.episode_length)
         else:
-            run.episode(dict(EpisodeRecord.plain(self.episode_return, self.episode_length).to_dict(), step=self.step))
+            buf.reward[slots], record = revised
+        run.episode(dict(record.to_dict(), step=self.step))
         self.episode_return, self.episode_length = 0.0, 0
 
     def train(self, run: Run) -> None:
@@ -415,7 +419,7 @@ class DrQv2Backbone:
         arrays.update({f"env/{k}": v for k, v in env_arrays.items()})
         arrays.update({f"eval_env/{k}": v for k, v in eval_arrays.items()})
         arrays["obs"] = self.obs
-        if self.core is not None:
+        if self.keep_features:
             arrays["episode_features"] = np.array(self.episode_features, dtype=np.float64).reshape(-1, FEATURE_DIM)
         synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
         self.method.save(directory)
@@ -445,7 +449,7 @@ class DrQv2Backbone:
             set_dmc_state(env, state[prefix], mine)
         self.obs = arrays["obs"]
         self.method.restore(directory)
-        if self.core is not None:
+        if self.keep_features:
             self.episode_features = list(arrays.get("episode_features", np.zeros((0, FEATURE_DIM))))
         self.episode_return, self.episode_length = state["episode"]
         self.rng.bit_generator.state = state["sample_rng"]

@@ -22,7 +22,6 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import global_rng_state, set_global_rng_state
 from necsa.experiments.envs import make_env
@@ -40,17 +39,14 @@ NUM_ATOMS, V_MIN, V_MAX, NOISY_STD = 51, -10.0, 10.0, 0.1
 PER_ALPHA, PER_BETA = 0.5, 0.4
 
 
-def _build(config: TrainConfig, core):
+def _build(config: TrainConfig, method: Method):
     import torch
     from tianshou.algorithm import RainbowDQN
     from tianshou.algorithm.modelfree.c51 import C51Policy
     from tianshou.algorithm.optim import AdamOptimizerFactory
-    from tianshou.data import Collector, PrioritizedReplayBuffer
+    from tianshou.data import Collector
     from tianshou.env import DummyVectorEnv
     from tianshou.env.atari.atari_network import RainbowNet
-
-    from necsa.adapters.features import HiddenFeatures
-    from necsa.adapters.tianshou import NecsaPrioritizedReplayBuffer
 
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)  # noqa: NPY002 (Tianshou samples priorities with the global RNG)
@@ -70,14 +66,8 @@ def _build(config: TrainConfig, core):
         n_step_return_horizon=config.n_steps,
         target_update_freq=config.target_update,
     )
-    kwargs = dict(alpha=PER_ALPHA, beta=PER_BETA, ignore_obs_next=True)
-    if core is not None:
-        with torch.no_grad():
-            in_dim = int(net.net(torch.zeros(1, 4, 84, 84)).shape[1])
-        features = HiddenFeatures(net.net, in_dim, HIDDEN_FEATURES, seed=config.seed, preprocess=lambda t: t.float())
-        buffer = NecsaPrioritizedReplayBuffer(config.buffer_size, necsa=core, feature_fn=features, **kwargs)
-    else:
-        buffer = PrioritizedReplayBuffer(config.buffer_size, **kwargs)
+    buffer = method.tianshou_buffer(config.buffer_size, net.net, (4, 84, 84), alpha=PER_ALPHA, beta=PER_BETA,
+                                    ignore_obs_next=True)  # fmt: skip
     train_collector = Collector(algorithm, train_envs, buffer, exploration_noise=True)
     test_collector = Collector(algorithm, test_envs, exploration_noise=True)
     return algorithm, buffer, train_collector, test_collector
@@ -117,7 +107,7 @@ class RainbowBackbone:
 
     def __init__(self, config: TrainConfig, method: Method, run_dir: Path) -> None:
         self.config, self.method = config, method
-        self.algorithm, self.buffer, self.train_collector, self.test_collector = _build(config, method.core)
+        self.algorithm, self.buffer, self.train_collector, self.test_collector = _build(config, method)
         self.step = 0
 
     def train(self, run: Run) -> None:

@@ -15,7 +15,11 @@ backbones, None for pixel ones), and hands it to the backbone and the run layer,
   backbone's (NECSA's memory); state kept in the replay buffer goes with the buffer;
 - at the end: :meth:`Method.finish` (files for the run directory, fields for ``summary.json``).
 
-Backbones that integrate NECSA into their own buffers (Rainbow, DrQ-v2) read :attr:`Method.core`.
+Pixel backbones with buffers of their own ask the method for the same things in their terms:
+Rainbow (Tianshou) for its replay buffer, :meth:`Method.tianshou_buffer`; DrQ-v2, which keeps each
+explored step's features when :attr:`Method.step_features` and hands every finished episode to
+:meth:`Method.revise_episode` (its rewards as training sees them, and the episode's log record).
+No backbone reads a method's internals.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:
-    from necsa import Necsa
+    import numpy as np
+
     from necsa.adapters.record import EpisodeRecord
     from necsa.experiments.config import TrainConfig
     from necsa.experiments.learners import LearnerHooks
@@ -37,7 +42,7 @@ class Method:
 
     name: ClassVar[str] = "none"
     logs_episodes: ClassVar[bool] = False  # True: episodes come from pop_episodes, not from the env
-    core: Necsa | None = None  # NECSA's core (NecsaMethod only)
+    step_features: ClassVar[bool] = False  # True: DrQ-v2 keeps each explored step's features for revise_episode
 
     def __init__(self, config: TrainConfig, env: Any = None) -> None:
         self.config = config
@@ -57,6 +62,22 @@ class Method:
 
     def learner_hooks(self) -> LearnerHooks | None:
         """How the critic's target and loss change (TD3, DDPG); None: SB3's TD3/DDPG unchanged."""
+        return None
+
+    def tianshou_buffer(self, size: int, trunk: Any, obs_shape: tuple[int, ...], **kwargs: Any) -> Any:
+        """Rainbow's replay buffer: Tianshou's prioritized one with ``kwargs`` (alpha, beta, ...).
+        ``trunk`` is the Q-network's convolutional trunk (observations of ``obs_shape``), for a method
+        that abstracts its features."""
+        from tianshou.data import PrioritizedReplayBuffer
+
+        return PrioritizedReplayBuffer(size, **kwargs)
+
+    def revise_episode(
+        self, features: np.ndarray | None, rewards: np.ndarray
+    ) -> tuple[np.ndarray, EpisodeRecord] | None:
+        """DrQ-v2: an episode ended with these env ``rewards`` (and, when :attr:`step_features`, the
+        features of its steps as the agent acted). Return the rewards training should see and the
+        episode's log record; None: the rewards stay, and the backbone logs the episode itself."""
         return None
 
     def attach(self, model: Any) -> None:

@@ -2,8 +2,10 @@
 
 The core (:func:`build_core`) is built from the task's preset and the run's overrides (SPEC
 section 8). On SB3 backbones the method supplies ``NecsaReplayBuffer`` (or its n-step version for
-DQN), which revises rewards as episodes finish and reports each one (hit rate, deltas, patterns);
-Rainbow and DrQ-v2 build their NECSA buffers from :attr:`NecsaMethod.core`. The core's memory is
+DQN), which revises rewards as episodes finish and reports each one (hit rate, deltas, patterns); on
+Rainbow, Tianshou's version of it on the Q-network trunk's hidden features; on DrQ-v2, whose buffer
+is its own, the method revises each finished episode from the actor trunk's features that the
+backbone kept as the agent acted (:meth:`NecsaMethod.revise_episode`). The core's memory is
 checkpointed beside the backbone's files (``necsa_memory.npz``) and saved into the run directory at
 the end, with the visit histogram in ``summary.json``.
 """
@@ -34,6 +36,7 @@ class NecsaMethod(Method):
 
     name: ClassVar[str] = "necsa"
     logs_episodes: ClassVar[bool] = True
+    step_features: ClassVar[bool] = True
 
     def __init__(self, config: TrainConfig, env: Any = None) -> None:
         super().__init__(config, env)
@@ -50,6 +53,24 @@ class NecsaMethod(Method):
         if c.algo == "dqn" and c.n_steps > 1:
             return NecsaNStepReplayBuffer, dict(kwargs, n_steps=c.n_steps, gamma=c.gamma)
         return NecsaReplayBuffer, kwargs
+
+    def tianshou_buffer(self, size: int, trunk: Any, obs_shape: tuple[int, ...], **kwargs: Any) -> Any:
+        """Tianshou's prioritized buffer with NECSA's episode revision on ``trunk``'s hidden features."""
+        import torch
+
+        from necsa.adapters.features import HiddenFeatures
+        from necsa.adapters.tianshou import NecsaPrioritizedReplayBuffer
+
+        with torch.no_grad():
+            in_dim = int(trunk(torch.zeros(1, *obs_shape)).shape[1])
+        features = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=self.config.seed, preprocess=lambda t: t.float())
+        return NecsaPrioritizedReplayBuffer(size, necsa=self.core, feature_fn=features, **kwargs)
+
+    def revise_episode(self, features: np.ndarray | None, rewards: np.ndarray) -> tuple[np.ndarray, EpisodeRecord]:
+        from necsa.adapters.record import EpisodeRecord
+
+        rev = self.core.process(features, rewards)
+        return rev.revised, EpisodeRecord.of(rev, self.core, env=0, added=0)
 
     def attach(self, model: Any) -> None:
         """DQN: the buffer abstracts the hidden features of the Q-network's trunk; ``--measure q``:
