@@ -109,6 +109,15 @@ def test_local_sweep_then_report(tmp_path):
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| InvertedPendulum-v5 | TD3 | 2 |" in md
 
+    # several roots (run directories, counted per parent in the header) and another method as the reference
+    dirs = sorted(out.glob("InvertedPendulum-v5-*"))
+    picked = write_report(dirs, tmp_path / "report3", at=[400], reps=200, against="NECSA-TD3")
+    assert picked["runs"] == 4 and picked["table"] == report["table"]
+    assert list(picked["aggregates"]["probability_of_improvement"]) == ["TD3 > NECSA-TD3"]
+    assert (tmp_path / "report3" / "report.md").read_text().startswith(f"# NECSA report: 4 run directories in {out}\n")
+    with pytest.raises(ValueError, match="NECSA-DQN"):
+        write_report(dirs, tmp_path / "report4", reps=200, against="NECSA-DQN")
+
 
 def test_sweep_ablation_report_and_failed_run(tmp_path, capsys):
     out = tmp_path / "abl"

@@ -44,6 +44,21 @@ __all__ = [
 ]
 
 
+def _describe_roots(roots: Sequence[str | os.PathLike]) -> str:
+    """The report's sources in a line: directories as given, run directories counted per parent
+    (``runs/episodic, 20 run directories in runs/variants``)."""
+    parts: list[str] = []
+    grouped: dict[str, int] = {}
+    for r in map(Path, roots):
+        if (r / "config.json").is_file():
+            grouped[str(r.parent)] = grouped.get(str(r.parent), 0) + 1
+        else:
+            parts.append(str(r))
+    for parent, n in grouped.items():
+        parts.append(f"{n} run director{'y' if n == 1 else 'ies'} in {parent}")
+    return ", ".join(parts)
+
+
 def write_report(
     root: str | os.PathLike | Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -59,7 +74,7 @@ def write_report(
     each method on a backbone against the plain backbone)."""
     runs = load_runs(root, include_unfinished=include_unfinished)
     if not isinstance(root, str | os.PathLike):
-        root = ", ".join(str(r) for r in root)
+        root = _describe_roots(root)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     at = list(at)
