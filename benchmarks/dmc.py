@@ -4,6 +4,9 @@
                                                                  # both exploration schedules
     python benchmarks/dmc.py --learning-check --frames 7000      # cartpole-balance, 1 seed each, side by side
     python benchmarks/dmc.py --learning-check --frames 14000 --batch-size 64   # more updates in the hour
+    python benchmarks/dmc.py --learning-check --frames 14000 --eval-every 2000 --batch-size 64
+        --out benchmarks/results/runs/dmc_check_fork --report benchmarks/results/dmc_check_fork
+                                                                 # (one line) the same under the authors' grid
     python benchmarks/dmc.py --render-fps                        # 84x84 frames per second, exact and fast
 
 The paper's tasks are cartpole-balance, hopper-stand and walker-walk; every run is DrQ-v2 with the
