@@ -456,3 +456,19 @@ def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path
                         out=str(tmp_path / "atari"))  # fmt: skip
     train(atari)
     assert halved["tianshou_buffer"] == (500, (4, 84, 84), ["alpha", "beta", "ignore_obs_next"])
+
+
+class ShortRewards(HalvedRewards):
+    def revise_episode(self, features, rewards):
+        return rewards[:-1], EpisodeRecord.plain(float(rewards.sum()), len(rewards))
+
+
+def test_a_method_returning_the_wrong_rewards_stops_with_a_clear_error(tmp_path, monkeypatch):
+    pytest.importorskip("dm_control")
+    row = registry.MethodEntry("short", "SHORT", f"{__name__}:ShortRewards", ("drqv2",), default_algo="drqv2")
+    monkeypatch.setitem(registry.METHODS, "short", row)
+    config = TrainConfig(env="dm_control/cartpole-balance-v0", method="short", steps=1000, learning_starts=1000,
+                         eval_every=1000, eval_episodes=1, quiet=True, device="cpu",
+                         out=str(tmp_path / "r"))  # fmt: skip
+    with pytest.raises(ValueError, match=r"one finite reward per step of the episode \(500\), got \(499,\)"):
+        train(config)

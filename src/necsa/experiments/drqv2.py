@@ -363,7 +363,13 @@ class DrQv2Backbone:
         if revised is None:
             record = EpisodeRecord.plain(self.episode_return, self.episode_length)
         else:
-            buf.reward[slots], record = revised
+            rewards, record = revised
+            rewards = np.asarray(rewards, dtype=np.float64)
+            if rewards.shape != slots.shape or not np.isfinite(rewards).all():
+                raise ValueError(f"--method {self.config.method}: revise_episode must return one finite reward per "
+                                 f"step of the episode ({slots.size}), got {rewards.shape} with "
+                                 f"{int((~np.isfinite(rewards)).sum())} not finite")  # fmt: skip
+            buf.reward[slots] = rewards
         run.episode(dict(record.to_dict(), step=self.step))
         self.episode_return, self.episode_length = 0.0, 0
 
