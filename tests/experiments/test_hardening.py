@@ -457,13 +457,16 @@ def test_ctrl_c_is_one_line_exit_130_and_the_run_stays_resumable(tmp_path):
     out = tmp_path / "run"
     argv = [*TRAIN_OK, *TINY, "--steps", "100000", "--checkpoint-every", "300", "--out", str(out)]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
-    proc = subprocess.Popen([sys.executable, "-m", "necsa.cli", *argv], stderr=subprocess.PIPE, text=True, env=env)
+    # a shell's background job (`bash .ci/run &`, nohup) ignores SIGINT, and so would the run, which
+    # inherits it: give the run the default disposition, as a terminal's Ctrl-C finds it
+    proc = subprocess.Popen([sys.executable, "-m", "necsa.cli", *argv], stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     deadline = time.monotonic() + 120
     while latest_checkpoint(out) is None and time.monotonic() < deadline:
         time.sleep(0.05)
     assert latest_checkpoint(out) is not None, "no checkpoint within 120 s: the interrupt would land anywhere"
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=180)  # a loaded machine (it once took over 60 s here beside 3 other runs)
+    _, err = proc.communicate(timeout=180)
     lines = [line for line in err.splitlines() if line.strip()]
     assert proc.returncode == 130 and len(lines) == 1 and "Traceback" not in err, err
     assert "interrupted" in lines[0] and "--resume" in lines[0]
