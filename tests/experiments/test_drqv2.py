@@ -24,6 +24,21 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+def keep_backbone(monkeypatch) -> dict:
+    """``seen["backbone"]``: the DrQ-v2 backbone of the next run, kept for inspection after it trains."""
+    from necsa.experiments import drqv2
+
+    seen = {}
+    original = drqv2.DrQv2Backbone.train
+
+    def keep(self, run):
+        seen["backbone"] = self
+        return original(self, run)
+
+    monkeypatch.setattr(drqv2.DrQv2Backbone, "train", keep)
+    return seen
+
+
 def test_dmc_env_pixels_and_action_repeat():
     from necsa.experiments.dmc import make_dmc_env
 
@@ -45,16 +60,7 @@ def test_necsa_drqv2_run_revises_the_buffer_as_a_replayed_core(tmp_path, monkeyp
     """Three episodes, no update (so the features do not drift): the buffer's rewards are those a fresh
     core gives when the same features and raw rewards are replayed through it (from the third episode
     on, patterns differ in score and the revision is not zero)."""
-    from necsa.experiments import drqv2
-
-    seen = {}
-    original = drqv2.DrQv2Backbone.train
-
-    def keep(self, run):
-        seen["backbone"] = self
-        return original(self, run)
-
-    monkeypatch.setattr(drqv2.DrQv2Backbone, "train", keep)
+    seen = keep_backbone(monkeypatch)
     config = TrainConfig(**SMALL, steps=3000, learning_starts=3000, out=str(tmp_path / "necsa"))
     run = train(config)
     for name in ("config.json", "eval.csv", "episodes.csv", "summary.json", "policy.pt", "necsa_memory.npz"):

@@ -427,23 +427,16 @@ def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path
     kept as the agent acted, the raw rewards) and trains on what comes back; Rainbow takes its buffer
     from the method."""
     pytest.importorskip("dm_control")
-    from necsa.experiments import drqv2
     from necsa.experiments.drqv2 import FEATURE_DIM
+    from tests.experiments.test_drqv2 import keep_backbone
 
-    seen = {}
-    original = drqv2.DrQv2Backbone.train
-
-    def keep(self, run):
-        seen["b"] = self
-        return original(self, run)
-
-    monkeypatch.setattr(drqv2.DrQv2Backbone, "train", keep)
+    seen = keep_backbone(monkeypatch)
     config = TrainConfig(env="dm_control/cartpole-balance-v0", method="halved", steps=2000, learning_starts=2000,
                          eval_every=1000, eval_episodes=1, batch_size=8, quiet=True, device="cpu",
                          out=str(tmp_path / "dmc"))  # fmt: skip
     run = train(config)
     assert [shape for shape, _ in halved["revise_episode"]] == [(500, FEATURE_DIM)] * 2
-    buf = seen["b"].buffer
+    buf = seen["backbone"].buffer
     stored = buf.has_next[: buf.size]
     assert np.allclose(buf.reward[: buf.size][stored], 0.5 * buf.raw_reward[: buf.size][stored])
     rows = read_csv(run / "episodes.csv")
