@@ -56,15 +56,20 @@ class NecsaMethod(Method):
 
     def tianshou_buffer(self, size: int, trunk: Any, obs_shape: tuple[int, ...], **kwargs: Any) -> Any:
         """Tianshou's prioritized buffer with NECSA's episode revision on ``trunk``'s hidden features."""
+        from necsa.adapters.tianshou import NecsaPrioritizedReplayBuffer
+
+        features = self._hidden_features(trunk, obs_shape, preprocess=lambda t: t.float())
+        return NecsaPrioritizedReplayBuffer(size, necsa=self.core, feature_fn=features, **kwargs)
+
+    def _hidden_features(self, trunk: Any, obs_shape: tuple[int, ...], **kwargs: Any) -> Any:
+        """The authors' 64 hidden features of a pixel trunk (its width probed with a zero observation)."""
         import torch
 
         from necsa.adapters.features import HiddenFeatures
-        from necsa.adapters.tianshou import NecsaPrioritizedReplayBuffer
 
         with torch.no_grad():
             in_dim = int(trunk(torch.zeros(1, *obs_shape)).shape[1])
-        features = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=self.config.seed, preprocess=lambda t: t.float())
-        return NecsaPrioritizedReplayBuffer(size, necsa=self.core, feature_fn=features, **kwargs)
+        return HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=self.config.seed, **kwargs)
 
     def revise_episode(self, features: np.ndarray | None, rewards: np.ndarray) -> tuple[np.ndarray, EpisodeRecord]:
         from necsa.adapters.record import EpisodeRecord
@@ -79,12 +84,7 @@ class NecsaMethod(Method):
 
         buffer = model.replay_buffer
         if self.config.algo == "dqn":
-            from necsa.adapters.features import HiddenFeatures
-
-            trunk = model.q_net.features_extractor.cnn
-            with torch.no_grad():
-                in_dim = int(trunk(torch.zeros(1, *model.observation_space.shape)).shape[1])
-            buffer.feature_fn = HiddenFeatures(trunk, in_dim, HIDDEN_FEATURES, seed=self.config.seed)
+            buffer.feature_fn = self._hidden_features(model.q_net.features_extractor.cnn, model.observation_space.shape)
         elif self.config.measure == "q":
 
             def q_values(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
