@@ -21,6 +21,13 @@ over 10 deterministic episodes (as the screening's stage 2):
   random start steps, a refresh of every stored episode's targets and 200 updates every 100 steps;
   1.5-2 h a run here): run ``--arms gem --seeds 0-2`` first, 3-4 when the cores allow.
 
+``--check`` is the check of EMAC's Walker2d against its published curves (issue 21: our two-seed
+mean at 100k fell above their spread), run into ``benchmarks/results/runs/emac_check`` and tabled in
+``emac_check.md``/``.json`` of the report: EMAC as above (v5, SB3's truncation; the ``emac`` arm's
+records) against the authors' conditions one at a time and together: Walker2d-v4 (v3's dynamics:
+the right foot's friction 0.9, where v5 gives both feet 1.9) and ``--timeout-terminal`` (their buffer
+stores the time-limit step as terminal).
+
 Seeds are the outer loop, so every arm's seed 0 finishes before any seed 1 starts; running again skips finished runs and
 resumes the rest from their checkpoints.
 
@@ -60,6 +67,13 @@ PAPER = {
 # EMAC's published curves (schatty/EMAC, 10 seeds, one evaluation at the step): mean, population std
 EMAC_PUBLISHED = {"Hopper": {50_000: (685, 380), 100_000: (1377, 649)},
                   "Walker2d": {50_000: (752, 334), 100_000: (1192, 397)}}  # fmt: skip
+# the check's conditions (--check): name -> (task, extra flags); "v5" is the emac arm's own records
+CHECK = {
+    "v4 + time limit terminal (theirs)": ("Walker2d-v4", ["--set", "timeout_terminal=true"]),
+    "v5 + time limit terminal": ("Walker2d-v5", ["--set", "timeout_terminal=true"]),
+    "v4": ("Walker2d-v4", []),
+}
+CHECK_OUT = "benchmarks/results/runs/emac_check"
 COLUMNS = {"DDPG": "DDPG", "TD3": "TD3", "EMAC": "EMAC-DDPG", "GEM": "GEM-TD3", "NECSA": "NECSA-TD3"}
 
 
@@ -74,9 +88,25 @@ def main() -> int:
     p.add_argument("--runs-only", action="store_true")
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--cost", action="store_true", help="only the cost per gradient step (cost.json)")
+    p.add_argument("--check", nargs="*", metavar="CONDITION", choices=list(CHECK),
+                   help="only the EMAC Walker2d check (module docstring): its conditions' runs (all, or those "
+                   "named) and emac_check.md; with --report-only only the table")  # fmt: skip
     args = p.parse_args()
     if args.cost:
         return write_cost(Path(args.report))
+    if args.check is not None:
+        failed = 0
+        if not args.report_only:
+            from necsa.experiments.sweep import parse_seeds
+
+            for seed in parse_seeds(args.seeds):
+                for name in args.check or list(CHECK):
+                    env, extra = CHECK[name]
+                    failed |= necsa("sweep", "--env", env, "--method", "emac", *extra, "--seeds", str(seed),
+                                    "--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
+                                    "--out", CHECK_OUT, "--workers", str(args.workers))  # fmt: skip
+        write_check(args.out, CHECK_OUT, Path(args.report))
+        return 1 if failed else 0
     failed = 0
     if not args.report_only:
         from necsa.experiments.sweep import parse_seeds
@@ -151,6 +181,48 @@ def write_paper_table(out: str, stage2: list[Path], report: Path) -> None:
             c = row[k]
             md.append(f"\n{env}, {k}: {c['final_mean']:.0f} +- {c['final_std']:.0f} ({c['seeds']} seeds)")
     (report / "paper_table.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+def write_check(out: str, check_out: str, report: Path) -> None:
+    """``emac_check.md``/``.json``: EMAC on Walker2d at 50k and 100k steps per condition and seed, beside
+    its published mean +- population std (10 seeds)."""
+    import numpy as np
+
+    from necsa.experiments.report.runs import load_runs
+
+    roots = [r for r in (out, check_out) if Path(r).exists()]
+    runs = [r for r in load_runs(roots) if r.config.get("method") == "emac" and r.env.startswith("Walker2d")]
+    conditions = {"v5 (ours: SB3's truncation)": ("Walker2d-v5", False)}
+    conditions.update({name: (env, bool(extra)) for name, (env, extra) in CHECK.items()})
+    table: dict = {}
+    for name, (env, terminal) in conditions.items():
+        group = sorted((r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
+                        and r.config.get("learning_starts") == 3000), key=lambda r: r.seed)  # fmt: skip
+        row: dict = {"env": env, "timeout_terminal": terminal, "seeds": [r.seed for r in group]}
+        for step in EMAC_PUBLISHED["Walker2d"]:
+            vals = [r.at(step) for r in group]
+            row[f"{step // 1000}k"] = vals
+            row[f"{step // 1000}k_mean"] = float(np.mean(vals)) if vals else None
+        row["final_last3"] = [r.final() for r in group]
+        table[name] = row
+    report.mkdir(parents=True, exist_ok=True)
+    (report / "emac_check.json").write_text(json.dumps({"published": EMAC_PUBLISHED["Walker2d"], "conditions": table},
+                                                       indent=1) + "\n")  # fmt: skip
+    pub = EMAC_PUBLISHED["Walker2d"]
+    md = ["| condition | seeds | 50k per seed | 50k mean | 100k per seed | 100k mean | final (last 3) per seed |",
+          "|---|---|---|---|---|---|---|",
+          f"| published (Walker2d-v3, 10 seeds, mean +- population std) | 10 | | {pub[50_000][0]} +- {pub[50_000][1]} "
+          f"| | {pub[100_000][0]} +- {pub[100_000][1]} | |"]  # fmt: skip
+    for name, row in table.items():
+        if not row["seeds"]:
+            md.append(f"| {name} | not run | | | | | |")
+            continue
+        cells = [", ".join(f"{v:.0f}" for v in row["50k"]), f"{row['50k_mean']:.0f}",
+                 ", ".join(f"{v:.0f}" for v in row["100k"]), f"{row['100k_mean']:.0f}",
+                 ", ".join(f"{v:.0f}" for v in row["final_last3"])]  # fmt: skip
+        md.append(f"| {name} | {', '.join(map(str, row['seeds']))} | " + " | ".join(cells) + " |")
+    (report / "emac_check.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
 
