@@ -170,6 +170,14 @@ def test_tianshou_buffer_revises_episodes_as_the_core_says():
         start += len(rew)
     assert len(core.memory) == len(ref.memory) and len(buf.pop_finished()) == 12
     assert (buf.rew[:start] != buf.raw_rew[:start]).any()
+    # a checkpoint's extra arrays restore the raw rewards and the add count, and drop the open episode
+    buf.add(Batch(obs=obs[0], act=0, rew=1.0, terminated=False, truncated=False, obs_next=obs[0], info={}))
+    saved = {k: np.array(v, copy=True) for k, v in buf.checkpoint_extra().items()}
+    assert all(k.startswith("extra/") for k in saved)
+    fresh = NecsaPrioritizedReplayBuffer(500, alpha=0.5, beta=0.4, necsa=make())
+    fresh.restore_extra(saved)
+    np.testing.assert_array_equal(fresh.raw_rew, buf.raw_rew)
+    assert fresh.n_adds == buf.n_adds == start + 1 and fresh._ep_ptrs == []
 
 
 def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):

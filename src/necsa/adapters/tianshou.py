@@ -75,6 +75,17 @@ class NecsaTianshouMixin:
         """Forget the open episode (a resumed run restarts its env); its slots keep raw rewards."""
         self._ep_ptrs, self._ep_rews = [], []
 
+    def checkpoint_extra(self) -> dict[str, np.ndarray]:
+        """What a checkpoint needs beyond Tianshou's own buffer state: the raw rewards and the add count
+        (the same protocol as the SB3 buffers': ``extra/`` arrays saved beside the buffer)."""
+        return {"extra/raw_rew": self.raw_rew, "extra/n_adds": np.array([self.n_adds], np.int64)}
+
+    def restore_extra(self, arrays: dict[str, np.ndarray]) -> None:
+        """Undo :meth:`checkpoint_extra`; the open episode is dropped (a resumed run restarts its env)."""
+        self.raw_rew[:] = arrays["extra/raw_rew"]
+        self.n_adds = int(arrays["extra/n_adds"][0])
+        self.drop_open_episode()
+
     def pop_finished(self) -> list[EpisodeRecord]:
         """The episodes finished since the last call (for logging)."""
         out, self.finished = self.finished, []

@@ -152,8 +152,7 @@ class RainbowBackbone:
         synced_write(directory / "model.pt", lambda f: torch.save(dict(blob, torch_rng=torch.get_rng_state()), f))
         arrays = {f"meta/{k}": v for k, v in _flatten(buffer._meta).items()}
         arrays["weight"] = buffer.weight._value
-        if hasattr(buffer, "raw_rew"):
-            arrays["raw_rew"] = buffer.raw_rew
+        arrays.update(getattr(buffer, "checkpoint_extra", dict)())  # a method's buffer's own state
         synced_write(directory / "buffer.npz", lambda f: np.savez(f, **arrays))
         self.method.save(directory)
         state = {
@@ -162,7 +161,6 @@ class RainbowBackbone:
             "buffer": {k: np.asarray(getattr(buffer, k)).tolist() for k in _BUFFER_INTS},
             "buffer_ep_return": np.asarray(buffer._ep_return).tolist(),
             "max_prio": float(buffer._max_prio),
-            "n_adds": int(getattr(buffer, "n_adds", 0)),
             "rng": global_rng_state(),
         }
         synced_write(directory / "state.json", json.dumps(state))
@@ -181,9 +179,6 @@ class RainbowBackbone:
         buffer._meta = _unflatten({k.removeprefix("meta/"): v for k, v in arrays.items() if k.startswith("meta/")})
         tree = {k: v for k, v in vars(buffer.weight).items() if k != "_min"}
         buffer.weight.__setstate__(dict(tree, _value=arrays["weight"]))  # rebuilds the min tree too
-        if "raw_rew" in arrays:
-            buffer.raw_rew[:] = arrays["raw_rew"]
-            buffer.n_adds = state["n_adds"]
         for k, v in state["buffer"].items():
             setattr(buffer, k, np.asarray(v) if isinstance(v, list) else v)
         buffer._ep_return = np.asarray(state["buffer_ep_return"])
@@ -192,9 +187,9 @@ class RainbowBackbone:
             last = int(buffer.last_index[0]) if np.ndim(buffer.last_index) else int(buffer.last_index)
             buffer._meta.truncated[last] = True
             buffer._meta.done[last] = True
+        if hasattr(buffer, "restore_extra"):  # NECSA's buffer: raw rewards; the open game is not revised
+            buffer.restore_extra({k: v for k, v in arrays.items() if k.startswith("extra/")})
         self.method.restore(directory)
-        if hasattr(buffer, "drop_open_episode"):  # NECSA's buffer: the open game's steps are not revised
-            buffer.drop_open_episode()
         set_global_rng_state(state["rng"])
         torch.set_rng_state(blob["torch_rng"])
         self.step = state["step"]
