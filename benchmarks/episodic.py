@@ -85,6 +85,7 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="benchmarks/results/runs/episodic")
     p.add_argument("--report", default="benchmarks/results/episodic")
+    p.add_argument("--check-out", default=CHECK_OUT, help="the check's runs (--check)")
     p.add_argument("--runs-only", action="store_true")
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--cost", action="store_true", help="only the cost per gradient step (cost.json)")
@@ -104,8 +105,8 @@ def main() -> int:
                     env, extra = CHECK[name]
                     failed |= necsa("sweep", "--env", env, "--method", "emac", *extra, "--seeds", str(seed),
                                     "--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
-                                    "--out", CHECK_OUT, "--workers", str(args.workers))  # fmt: skip
-        write_check(args.out, CHECK_OUT, Path(args.report))
+                                    "--out", args.check_out, "--workers", str(args.workers))  # fmt: skip
+        write_check(args.out, args.check_out, Path(args.report))
         return 1 if failed else 0
     failed = 0
     if not args.report_only:
