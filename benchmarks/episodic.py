@@ -98,14 +98,11 @@ def main() -> int:
     if args.check is not None:
         failed = 0
         if not args.report_only:
-            from necsa.experiments.sweep import parse_seeds
-
-            for seed in parse_seeds(args.seeds):
-                for name in args.check or list(CHECK):
-                    env, extra = CHECK[name]
-                    failed |= necsa("sweep", "--env", env, "--method", "emac", *extra, "--seeds", str(seed),
-                                    "--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
-                                    "--out", args.check_out, "--workers", str(args.workers))  # fmt: skip
+            for name in args.check or list(CHECK):  # a condition's seeds side by side
+                env, extra = CHECK[name]
+                failed |= necsa("sweep", "--env", env, "--method", "emac", *extra, "--seeds", args.seeds,
+                                "--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
+                                "--out", args.check_out, "--workers", str(args.workers))  # fmt: skip
         write_check(args.out, args.check_out, Path(args.report))
         return 1 if failed else 0
     failed = 0
