@@ -222,6 +222,38 @@ def write_check(out: str, check_out: str, report: Path) -> None:
         md.append(f"| {name} | {', '.join(map(str, row['seeds']))} | " + " | ".join(cells) + " |")
     (report / "emac_check.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+    plot_check(runs, conditions, report / "emac_check.png")
+
+
+def plot_check(runs: list, conditions: dict, path: Path) -> None:
+    """Each condition's seeds (thin) and their mean (thick) against the published mean +- std."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, (name, (env, terminal)) in enumerate(conditions.items()):
+        group = [r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
+                 and r.config.get("learning_starts") == 3000]  # fmt: skip
+        if not group:
+            continue
+        color = f"C{i}"
+        for r in group:
+            ax.plot(r.steps, r.returns, color=color, lw=0.6, alpha=0.5)
+        n = min(len(r.steps) for r in group)
+        mean = np.mean([r.returns[:n] for r in group], axis=0)
+        ax.plot(group[0].steps[:n], mean, color=color, lw=2, label=f"{name} ({len(group)} seeds)")
+    pub = EMAC_PUBLISHED["Walker2d"]
+    steps = list(pub)
+    ax.errorbar(steps, [pub[s][0] for s in steps], yerr=[pub[s][1] for s in steps], fmt="ks", capsize=5,
+                label="published (Walker2d-v3, 10 seeds, mean +- std)")  # fmt: skip
+    ax.set(xlabel="env steps", ylabel="evaluation return (10 episodes)", title="EMAC on Walker2d: the check")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300) -> int:
