@@ -24,9 +24,9 @@ over 10 deterministic episodes (as the screening's stage 2):
 ``--check`` is the check of EMAC's Walker2d against its published curves (issue 21: our two-seed
 mean at 100k fell above their spread), run into ``benchmarks/results/runs/emac_check`` and tabled in
 ``emac_check.md``/``.json`` of the report: EMAC as above (v5, SB3's truncation; the ``emac`` arm's
-records) against the authors' conditions one at a time and together: Walker2d-v4 (v3's dynamics:
-the right foot's friction 0.9, where v5 gives both feet 1.9) and ``--timeout-terminal`` (their buffer
-stores the time-limit step as terminal).
+records) against the authors' conditions: ``--timeout-terminal`` (their buffer stores the time-limit
+step as terminal) on v5, and with it Walker2d-v4 (v3's dynamics: the right foot's friction 0.9,
+where v5 gives both feet 1.9).
 
 Seeds are the outer loop, so every arm's seed 0 finishes before any seed 1 starts; running again skips finished runs and
 resumes the rest from their checkpoints.
@@ -71,8 +71,7 @@ EMAC_PUBLISHED = {"Hopper": {50_000: (685, 380), 100_000: (1377, 649)},
 CHECK = {
     "v4 + time limit terminal (theirs)": ("Walker2d-v4", ["--set", "timeout_terminal=true"]),
     "v5 + time limit terminal": ("Walker2d-v5", ["--set", "timeout_terminal=true"]),
-    "v4": ("Walker2d-v4", []),
-}
+}  # v5 against v5 + terminal is the truncation's effect, v5 + terminal against v4 + terminal the feet's
 CHECK_OUT = "benchmarks/results/runs/emac_check"
 COLUMNS = {"DDPG": "DDPG", "TD3": "TD3", "EMAC": "EMAC-DDPG", "GEM": "GEM-TD3", "NECSA": "NECSA-TD3"}
 
