@@ -67,10 +67,10 @@ PAPER = {
 # EMAC's published curves (schatty/EMAC, 10 seeds, one evaluation at the step): mean, population std
 EMAC_PUBLISHED = {"Hopper": {50_000: (685, 380), 100_000: (1377, 649)},
                   "Walker2d": {50_000: (752, 334), 100_000: (1192, 397)}}  # fmt: skip
-# the check's conditions (--check): name -> (task, extra flags); "v5" is the emac arm's own records
+# the check's conditions (--check): name -> (task, time limit terminal); "v5" is the emac arm's own records
 CHECK = {
-    "v4 + time limit terminal (theirs)": ("Walker2d-v4", ["--set", "timeout_terminal=true"]),
-    "v5 + time limit terminal": ("Walker2d-v5", ["--set", "timeout_terminal=true"]),
+    "v4 + time limit terminal (theirs)": ("Walker2d-v4", True),
+    "v5 + time limit terminal": ("Walker2d-v5", True),
 }  # v5 against v5 + terminal is the truncation's effect, v5 + terminal against v4 + terminal the feet's
 CHECK_OUT = "benchmarks/results/runs/emac_check"
 COLUMNS = {"DDPG": "DDPG", "TD3": "TD3", "EMAC": "EMAC-DDPG", "GEM": "GEM-TD3", "NECSA": "NECSA-TD3"}
@@ -94,14 +94,17 @@ def main() -> int:
     args = p.parse_args()
     if args.cost:
         return write_cost(Path(args.report))
+    # every arm's and the check's protocol: 100k steps, an evaluation of 10 episodes every 5000
+    protocol = ["--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
+                "--workers", str(args.workers)]  # fmt: skip
     if args.check is not None:
         failed = 0
         if not args.report_only:
             for name in args.check or list(CHECK):  # a condition's seeds side by side
-                env, extra = CHECK[name]
-                failed |= necsa("sweep", "--env", env, "--method", "emac", *extra, "--seeds", args.seeds,
-                                "--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
-                                "--out", args.check_out, "--workers", str(args.workers))  # fmt: skip
+                env, terminal = CHECK[name]
+                flags = ["--set", "timeout_terminal=true"] if terminal else []
+                failed |= necsa("sweep", "--env", env, "--method", "emac", *flags, "--seeds", args.seeds, *protocol,
+                                "--out", args.check_out)  # fmt: skip
         write_check(args.out, args.check_out, Path(args.report))
         return 1 if failed else 0
     failed = 0
@@ -111,9 +114,8 @@ def main() -> int:
         for seed in parse_seeds(args.seeds):
             for arm in args.arms:
                 a = ARMS[arm]
-                failed |= necsa("sweep", "--env", *a["tasks"], *a["args"], "--seeds", str(seed), "--steps",
-                                str(args.steps), "--eval-every", "5000", "--eval-episodes", "10", "--out", args.out,
-                                "--workers", str(args.workers))  # fmt: skip
+                failed |= necsa("sweep", "--env", *a["tasks"], *a["args"], "--seeds", str(seed), *protocol,
+                                "--out", args.out)  # fmt: skip
     if not args.runs_only:
         stage2 = [d for t in TASKS for kind in ("td3", "necsa-td3") for d in sorted(STAGE2.glob(f"{t}-{kind}-[0-9]"))]
         failed |= necsa("report", args.out, *map(str, stage2), "--out", args.report, "--against", "TD3")
@@ -190,12 +192,13 @@ def write_check(out: str, check_out: str, report: Path) -> None:
 
     roots = [r for r in (out, check_out) if Path(r).exists()]
     runs = [r for r in load_runs(roots) if r.config.get("method") == "emac" and r.env.startswith("Walker2d")]
-    conditions = {"v5 (ours: SB3's truncation)": ("Walker2d-v5", False)}
-    conditions.update({name: (env, bool(extra)) for name, (env, extra) in CHECK.items()})
+    conditions = {"v5 (ours: SB3's truncation)": ("Walker2d-v5", False), **CHECK}
+    groups = {name: sorted((r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
+                            and r.config.get("learning_starts") == 3000), key=lambda r: r.seed)
+              for name, (env, terminal) in conditions.items()}  # fmt: skip
     table: dict = {}
     for name, (env, terminal) in conditions.items():
-        group = sorted((r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
-                        and r.config.get("learning_starts") == 3000), key=lambda r: r.seed)  # fmt: skip
+        group = groups[name]
         row: dict = {"env": env, "timeout_terminal": terminal, "seeds": [r.seed for r in group]}
         for step in EMAC_PUBLISHED["Walker2d"]:
             vals = [r.at(step) for r in group]
@@ -221,10 +224,10 @@ def write_check(out: str, check_out: str, report: Path) -> None:
         md.append(f"| {name} | {', '.join(map(str, row['seeds']))} | " + " | ".join(cells) + " |")
     (report / "emac_check.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
-    plot_check(runs, conditions, report / "emac_check.png")
+    plot_check(groups, report / "emac_check.png")
 
 
-def plot_check(runs: list, conditions: dict, path: Path) -> None:
+def plot_check(groups: dict, path: Path) -> None:
     """Each condition's seeds (thin) and their mean (thick) against the published mean +- std."""
     import matplotlib
 
@@ -233,9 +236,7 @@ def plot_check(runs: list, conditions: dict, path: Path) -> None:
     import numpy as np
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for i, (name, (env, terminal)) in enumerate(conditions.items()):
-        group = [r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
-                 and r.config.get("learning_starts") == 3000]  # fmt: skip
+    for i, (name, group) in enumerate(groups.items()):
         if not group:
             continue
         color = f"C{i}"
