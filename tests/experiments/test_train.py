@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from necsa import Necsa
 from necsa.cli import main
+from necsa.experiments.checkpoint import MANIFEST, latest_checkpoint
 from necsa.experiments.train import TrainConfig, train
 
 SMALL = dict(
@@ -163,6 +165,15 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
     ]
     argv += ["--quiet", "--hidden-sizes", "32", "32"] + ([] if necsa else ["--no-necsa"])
     kill_after_first_checkpoint(argv, killed)
+    state = latest_checkpoint(killed) / "run.json"
+    cpu_before = json.loads(state.read_text())["cpu_seconds"]  # the killed process's CPU time
+    if not necsa:  # a checkpoint from before the CPU time was kept: the total is unknown, not too small
+        state.write_text(json.dumps({k: v for k, v in json.loads(state.read_text()).items() if k != "cpu_seconds"}))
+        manifest = state.parent / MANIFEST
+        files = dict(
+            json.loads(manifest.read_text())["files"], **{"run.json": hashlib.sha256(state.read_bytes()).hexdigest()}
+        )
+        manifest.write_text(json.dumps({"files": files}))
 
     assert main(["train", "--resume", str(killed), "--quiet"]) == 0
     for name in ("eval.csv", "episodes.csv"):
@@ -175,6 +186,10 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
     summary = json.loads((killed / "summary.json").read_text())
     assert summary["resumed_at"] and summary["resumed_at"][0] % 500 == 0
     assert len(summary["resumed_on"]) == len(summary["resumed_at"]) and all(summary["resumed_on"])
+    whole_summary = json.loads((whole / "summary.json").read_text())
+    assert 0 < whole_summary["cpu_seconds"] and 0 < whole_summary["wall_seconds"]
+    assert cpu_before > 0
+    assert summary["cpu_seconds"] is None if not necsa else summary["cpu_seconds"] > cpu_before  # both processes'
     assert main(["train", "--resume", str(killed)]) == 2  # finished: nothing to resume
 
 
@@ -188,8 +203,6 @@ def test_resume_refuses_new_settings(tmp_path, capsys):
 
 
 def test_half_written_checkpoints_are_ignored(tmp_path):
-    from necsa.experiments.checkpoint import latest_checkpoint
-
     root = tmp_path / "checkpoints"
     (root / ".tmp-abc").mkdir(parents=True)  # a write killed before its rename
     (root / "step-000000500").mkdir()  # no state.json: not complete

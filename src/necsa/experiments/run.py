@@ -226,14 +226,15 @@ class Run:
         self.state: dict[str, Any] = {
             "last_eval": float("nan"),
             "last_eval_step": -1,
-            "wall_seconds": 0.0,
+            "wall_seconds": 0.0,  # elapsed time, pauses (SIGSTOP, a suspended laptop) included
+            "cpu_seconds": 0.0,  # the process's CPU time, all its threads; None when an old checkpoint lacked it
             "resumed_at": [],
             "checkpoint_step": 0,
             "open_return": [0.0],  # the baseline's open episode (NECSA runs keep it in the buffer)
             "open_length": [0],
             "calibration_recorded": False,
         }
-        self._t0 = time.perf_counter()
+        self._t0, self._cpu0 = time.perf_counter(), time.process_time()
         self._shown = 0
         self._logs: tuple[CsvLog, CsvLog] | None = None
         self._writer = None
@@ -278,7 +279,7 @@ class Run:
         if not every or step // every <= state["checkpoint_step"] // every or step >= self.config.steps:
             return None
         state["checkpoint_step"] = step
-        extra = dict(state, wall_seconds=state["wall_seconds"] + time.perf_counter() - self._t0)
+        extra = dict(state, **self._elapsed())
         extra["config"] = dataclasses.asdict(self.config)  # what --resume checks config.json against
         extra["eval_rows"] = count_rows(self.run_dir / "eval.csv")
         extra["episode_rows"] = count_rows(self.run_dir / "episodes.csv")
@@ -322,6 +323,8 @@ class Run:
             check_resumable(dataclasses.asdict(config), recorded, int(extra["checkpoint_step"]), checkpoint)
             self.backbone.restore(checkpoint)
             self.state.update(extra)
+            if "cpu_seconds" not in extra:  # a checkpoint written before the CPU time was kept
+                self.state["cpu_seconds"] = None
             self.state["resumed_at"] = [*self.state["resumed_at"], self.backbone.step]
             self.state["resumed_on"] = [*self.state.get("resumed_on", []), _cpu_model()]  # the CPU of each resume
             truncate_csv(run_dir / "eval.csv", self.state.pop("eval_rows"))
@@ -335,7 +338,13 @@ class Run:
         unit = self.unit
         self._bar = tqdm(total=config.steps, initial=self._shown, disable=config.quiet, unit=unit,
                          dynamic_ncols=True, desc=run_dir.name)  # fmt: skip
-        self._t0 = time.perf_counter()
+        self._t0, self._cpu0 = time.perf_counter(), time.process_time()
+
+    def _elapsed(self) -> dict[str, float | None]:
+        """``wall_seconds`` and ``cpu_seconds`` of the run so far, its earlier processes' included."""
+        cpu = self.state["cpu_seconds"]
+        return {"wall_seconds": self.state["wall_seconds"] + time.perf_counter() - self._t0,
+                "cpu_seconds": None if cpu is None else cpu + time.process_time() - self._cpu0}  # fmt: skip
 
     def _close(self) -> None:
         for closer in (self._bar, self._writer, *(self._logs or ())):
@@ -348,7 +357,7 @@ class Run:
         self.backbone.save_policy(run_dir / "policy.pt")
         summary = {
             "steps": config.steps,
-            "wall_seconds": self.state["wall_seconds"] + time.perf_counter() - self._t0,
+            **self._elapsed(),
             "final_eval_mean": self.state["last_eval"],
             "resumed_at": self.state["resumed_at"],
             "resumed_on": self.state.get("resumed_on", []),
