@@ -75,6 +75,22 @@ def test_runs_normalisation_leaves_out_a_task_whose_baseline_is_not_above_random
     np.testing.assert_allclose(scores["NECSA-TD3"][:, 0], (np.mean([-900.0, -300.0, -250.0]) + 1200.0) / base)
 
 
+def test_runs_normalisation_leaves_out_a_baseline_that_barely_beats_random():
+    """A baseline above random by less than two standard errors of its mean gives no scale: dividing by
+    that margin would scale its seeds' noise up (here a return of 30 would score 100 times the baseline's 20.1)."""
+    runs = []
+    for s, final in enumerate([21.0, 19.0, 20.3]):  # mean 20.1 against random 20.0, standard error 0.6
+        runs += [_run("Hopper-v5", s, False, [final] * 3, 20.0), _run("Hopper-v5", s, True, [30.0] * 3, 20.0)]
+    scores, tasks, refs = normalized_scores(runs, "runs")
+    assert tasks == [] and "within 2.0 standard errors" in refs["Hopper-v5"]["skipped"]
+    runs = [r for r in runs if r.config["method"] == "necsa"] + [  # a clear margin: the task is kept
+        _run("Hopper-v5", s, False, [final] * 3, 20.0) for s, final in enumerate([26.0, 24.0, 25.3])
+    ]
+    scores, tasks, refs = normalized_scores(runs, "runs")
+    assert tasks == ["Hopper-v5"] and refs["Hopper-v5"]["reference"] == pytest.approx(25.1)
+    assert normalized_scores(runs, "anchors")[1] == ["Hopper-v5"]  # the anchors' scale has no such test
+
+
 def test_each_method_keeps_its_own_seeds():
     """A 5-seed arm beside a 3-seed arm keeps its 5 seeds (the scores are what they are without the
     other arm); an arm with fewer runs on one task is cut to that number on every task."""

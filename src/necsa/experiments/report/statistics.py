@@ -165,6 +165,7 @@ def bootstrap_band(curves: np.ndarray, reps: int, seed: int = 0) -> tuple[np.nda
     return np.nan_to_num(lo, nan=curves.mean(axis=0)), np.nan_to_num(hi, nan=curves.mean(axis=0))
 
 
+NOISE_MARGIN = 2.0  # --normalize runs: the baseline must beat random by this many standard errors of its mean
 SCORES = {"final": Run.final, "auc": lambda r: float(r.returns.mean())}  # what is normalised and aggregated
 
 
@@ -179,8 +180,10 @@ def normalized_scores(
     Each method's matrix has the same number of runs on every task (its smallest, seeds in order),
     as rliable needs; methods may differ in it (a 5-seed arm keeps its 5 seeds beside 3-seed arms, and
     its figures do not change when other methods with the same tasks join the report).
-    Tasks that cannot be normalised (no reference, or a reference not above the random return, which
-    would turn the scale upside down) are left out; ``refs[task]["skipped"]`` says why.
+    Tasks that cannot be normalised (no reference, a reference not above the random return, which
+    would turn the scale upside down, or, with ``normalize="runs"``, a baseline whose margin over the
+    random return is under ``NOISE_MARGIN`` standard errors of its mean, which would scale its seeds'
+    noise up into large scores) are left out; ``refs[task]["skipped"]`` says why.
     """
     if normalize not in ("anchors", "runs"):
         raise ValueError(f"--normalize must be anchors or runs, got {normalize!r}")
@@ -204,6 +207,12 @@ def normalized_scores(
             why = "no baseline (--method none) runs"
         if ref is not None and ref <= random:  # (score - random) / (ref - random) would flip sign
             ref, why = None, f"the reference return {ref:.4g} is not above the random return {random:.4g}"
+        elif ref is not None and normalize == "runs" and len(base) > 1:
+            margin, se = ref - random, float(np.std(base, ddof=1) / np.sqrt(len(base)))
+            if margin < NOISE_MARGIN * se:  # dividing by a margin the seeds cannot tell from zero: noise scaled up
+                ref, why = None, (f"the baseline's mean final return {ref:.4g} is within {NOISE_MARGIN} standard "
+                                  f"errors ({se:.3g}) of the random return {random:.4g}: no scale to normalise "
+                                  "by (use --normalize anchors, or more seeds)")  # fmt: skip
         if ref is None:
             refs[env] = {"skipped": why}
             continue
