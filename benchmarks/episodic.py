@@ -68,8 +68,9 @@ PAPER = {
 EMAC_PUBLISHED = {"Hopper": {50_000: (685, 380), 100_000: (1377, 649)},
                   "Walker2d": {50_000: (752, 334), 100_000: (1192, 397)}}  # fmt: skip
 # the check's conditions (--check): name -> (task, time limit terminal); "v5" is the emac arm's own records
+THEIRS = "v4 + time limit terminal (theirs)"  # the authors' own conditions
 CHECK = {
-    "v4 + time limit terminal (theirs)": ("Walker2d-v4", True),
+    THEIRS: ("Walker2d-v4", True),
     "v5 + time limit terminal": ("Walker2d-v5", True),
 }  # v5 against v5 + terminal is the truncation's effect, v5 + terminal against v4 + terminal the feet's
 CHECK_OUT = "benchmarks/results/runs/emac_check"
@@ -119,18 +120,23 @@ def main() -> int:
     if not args.runs_only:
         stage2 = [d for t in TASKS for kind in ("td3", "necsa-td3") for d in sorted(STAGE2.glob(f"{t}-{kind}-[0-9]"))]
         failed |= necsa("report", args.out, *map(str, stage2), "--out", args.report, "--against", "TD3")
-        write_paper_table(args.out, stage2, Path(args.report))
+        write_paper_table(args.out, stage2, Path(args.report), args.check_out)
     return 1 if failed else 0
 
 
-def write_paper_table(out: str, stage2: list[Path], report: Path) -> None:
-    """``paper_table.md``/``.json``: the paper-shaped table (module docstring)."""
+def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str | None = None) -> None:
+    """``paper_table.md``/``.json``: the paper-shaped table (module docstring); with the check's records
+    (``check_out``), EMAC under the authors' conditions beside the task's EMAC column."""
     import numpy as np
 
     from necsa.experiments.report.runs import by_method, load_runs, task_name
 
     runs = load_runs([out, *stage2])
     groups = by_method(runs)
+    env_theirs, _ = CHECK[THEIRS]
+    theirs = [r for r in (load_runs([check_out]) if check_out and Path(check_out).exists() else [])
+              if r.env == env_theirs and r.config.get("timeout_terminal") and r.config.get("method") == "emac"
+              and r.config.get("learning_starts") == 3000]  # fmt: skip
     table: dict = {}
     for env in sorted({e for e, _ in groups}):
         task = task_name(env)
@@ -155,6 +161,12 @@ def write_paper_table(out: str, stage2: list[Path], report: Path) -> None:
                 ours = float(np.mean([r.at(step) for r in emac]))
                 row[f"EMAC published {step // 1000}k"] = {"published_mean": mean, "published_std": std, "ours": ours,
                                                           "inside_spread": abs(ours - mean) <= std}  # fmt: skip
+        if theirs and task_name(env_theirs) == task:
+            final = np.array([r.at(100_000) for r in theirs])
+            mean, std = EMAC_PUBLISHED[task][100_000]
+            row[f"EMAC, their conditions ({env_theirs}, time limit terminal)"] = {
+                "seeds": len(theirs), "final_mean": float(final.mean()), "final_std": float(final.std()),
+                "inside_spread": bool(abs(final.mean() - mean) <= std)}  # fmt: skip
         table[env] = row
     report.mkdir(parents=True, exist_ok=True)
     (report / "paper_table.json").write_text(json.dumps(table, indent=1) + "\n")
@@ -179,6 +191,9 @@ def write_paper_table(out: str, stage2: list[Path], report: Path) -> None:
         for k in extra:
             c = row[k]
             md.append(f"\n{env}, {k}: {c['final_mean']:.0f} +- {c['final_std']:.0f} ({c['seeds']} seeds)")
+            if "inside_spread" in c:
+                md[-1] += (f", {'inside' if c['inside_spread'] else 'outside'} the published spread: the EMAC "
+                           f"column is EMAC on {env}, the task of this table")  # fmt: skip
     (report / "paper_table.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
@@ -206,8 +221,11 @@ def write_check(out: str, check_out: str, report: Path) -> None:
             row[f"{step // 1000}k_mean"] = float(np.mean(vals)) if vals else None
         row["final_last3"] = [r.final() for r in group]
         table[name] = row
+    ours, theirs = table["v5 (ours: SB3's truncation)"]["100k"], table[THEIRS]["100k"]
+    comparison = compare(ours, theirs) if len(ours) > 1 and len(theirs) > 1 else None
     report.mkdir(parents=True, exist_ok=True)
-    (report / "emac_check.json").write_text(json.dumps({"published": EMAC_PUBLISHED["Walker2d"], "conditions": table},
+    (report / "emac_check.json").write_text(json.dumps({"published": EMAC_PUBLISHED["Walker2d"], "conditions": table,
+                                                        "v5 against theirs at 100k": comparison},
                                                        indent=1) + "\n")  # fmt: skip
     pub = EMAC_PUBLISHED["Walker2d"]
     md = ["| condition | seeds | 50k per seed | 50k mean | 100k per seed | 100k mean | final (last 3) per seed |",
@@ -222,9 +240,27 @@ def write_check(out: str, check_out: str, report: Path) -> None:
                  ", ".join(f"{v:.0f}" for v in row["100k"]), f"{row['100k_mean']:.0f}",
                  ", ".join(f"{v:.0f}" for v in row["final_last3"])]  # fmt: skip
         md.append(f"| {name} | {', '.join(map(str, row['seeds']))} | " + " | ".join(cells) + " |")
+    if comparison:
+        c = comparison
+        md.append(f"\nv5 against {THEIRS} at 100k: {c['pairs_favouring_first']} of {c['pairs']} seed pairs favour v5; "
+                  f"one-sided exact Mann-Whitney p = {c['mann_whitney_p']:.3f}, Welch p = {c['welch_p']:.3f} "
+                  f"(one-sided); means {c['mean_first']:.0f} and {c['mean_second']:.0f}")  # fmt: skip
     (report / "emac_check.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     plot_check(groups, report / "emac_check.png")
+
+
+def compare(first: list[float], second: list[float]) -> dict:
+    """Whether ``first`` lies above ``second``: the seed pairs that say so, and one-sided p-values of the
+    exact Mann-Whitney U test and Welch's t-test (scipy)."""
+    from scipy import stats
+
+    pairs = sum(a > b for a in first for b in second)
+    mw = stats.mannwhitneyu(first, second, alternative="greater", method="exact")
+    welch = stats.ttest_ind(first, second, equal_var=False, alternative="greater")
+    return {"pairs_favouring_first": int(pairs), "pairs": len(first) * len(second),
+            "mann_whitney_p": float(mw.pvalue), "welch_p": float(welch.pvalue),
+            "mean_first": float(sum(first) / len(first)), "mean_second": float(sum(second) / len(second))}  # fmt: skip
 
 
 def plot_check(groups: dict, path: Path) -> None:
