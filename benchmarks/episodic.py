@@ -73,6 +73,7 @@ CHECK = {
     THEIRS: ("Walker2d-v4", True),
     "v5 + time limit terminal": ("Walker2d-v5", True),
 }  # v5 against v5 + terminal is the truncation's effect, v5 + terminal against v4 + terminal the feet's
+CONDITIONS = {"v5 (ours: SB3's truncation)": ("Walker2d-v5", False), **CHECK}  # the check's table: the emac arm too
 CHECK_OUT = "benchmarks/results/runs/emac_check"
 COLUMNS = {"DDPG": "DDPG", "TD3": "TD3", "EMAC": "EMAC-DDPG", "GEM": "GEM-TD3", "NECSA": "NECSA-TD3"}
 
@@ -134,9 +135,7 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
     runs = load_runs([out, *stage2])
     groups = by_method(runs)
     env_theirs, _ = CHECK[THEIRS]
-    theirs = [r for r in (load_runs([check_out]) if check_out and Path(check_out).exists() else [])
-              if r.env == env_theirs and r.config.get("timeout_terminal") and r.config.get("method") == "emac"
-              and r.config.get("learning_starts") == 3000]  # fmt: skip
+    theirs = check_groups(out, check_out)[THEIRS] if check_out else []
     table: dict = {}
     for env in sorted({e for e, _ in groups}):
         task = task_name(env)
@@ -198,21 +197,25 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
     print("\n".join(md))
 
 
+def check_groups(out: str, check_out: str) -> dict[str, list]:
+    """The check's finished EMAC runs (authors' 3000 start steps) per condition of ``CONDITIONS``, by seed."""
+    from necsa.experiments.report.runs import load_runs
+
+    roots = [r for r in (out, check_out) if Path(r).exists()]
+    runs = [r for r in load_runs(roots) if r.config.get("method") == "emac" and r.env.startswith("Walker2d")]
+    return {name: sorted((r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
+                          and r.config.get("learning_starts") == 3000), key=lambda r: r.seed)
+            for name, (env, terminal) in CONDITIONS.items()}  # fmt: skip
+
+
 def write_check(out: str, check_out: str, report: Path) -> None:
     """``emac_check.md``/``.json``: EMAC on Walker2d at 50k and 100k steps per condition and seed, beside
     its published mean +- population std (10 seeds)."""
     import numpy as np
 
-    from necsa.experiments.report.runs import load_runs
-
-    roots = [r for r in (out, check_out) if Path(r).exists()]
-    runs = [r for r in load_runs(roots) if r.config.get("method") == "emac" and r.env.startswith("Walker2d")]
-    conditions = {"v5 (ours: SB3's truncation)": ("Walker2d-v5", False), **CHECK}
-    groups = {name: sorted((r for r in runs if r.env == env and bool(r.config.get("timeout_terminal")) == terminal
-                            and r.config.get("learning_starts") == 3000), key=lambda r: r.seed)
-              for name, (env, terminal) in conditions.items()}  # fmt: skip
+    groups = check_groups(out, check_out)
     table: dict = {}
-    for name, (env, terminal) in conditions.items():
+    for name, (env, terminal) in CONDITIONS.items():
         group = groups[name]
         row: dict = {"env": env, "timeout_terminal": terminal, "seeds": [r.seed for r in group]}
         for step in EMAC_PUBLISHED["Walker2d"]:
