@@ -263,6 +263,7 @@ def test_emac_run_fills_its_memory_and_resumes_identically(tmp_path):
     summary = json.loads((whole / "summary.json").read_text())
     finished = sum(int(r["length"]) for r in eps)
     assert summary["memory"] == finished and 0 < 2000 - finished < 1000  # whole episodes only
+    assert "patterns" not in summary  # EMAC has no patterns: its summary does not claim 0 of them
 
     killed = tmp_path / "killed"
     argv = ["train", "--env", "InvertedPendulum-v5", "--method", "emac", "--steps", "2000", "--learning-starts",

@@ -105,8 +105,9 @@ class Method:
         """Read what :meth:`save` wrote."""
 
     def finish(self, run_dir: Path) -> dict[str, Any]:
-        """Write the method's final files into the run directory; return fields for ``summary.json``."""
-        return {"patterns": 0}
+        """Write the method's final files into the run directory; return fields for ``summary.json``
+        (none for the plain backbone: a field such as ``patterns`` belongs to a method that has them)."""
+        return {}
 
 
 class BufferMemoryMethod(Method):
@@ -126,4 +127,4 @@ class BufferMemoryMethod(Method):
         return {"memory": self.buffer.size if self.buffer is not None else 0}
 
     def finish(self, run_dir: Path) -> dict[str, Any]:
-        return {"patterns": 0, "memory": int(self.buffer.size)}
+        return {"memory": int(self.buffer.size)}
