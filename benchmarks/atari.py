@@ -28,7 +28,11 @@ normalised from the published random score to the Rainbow runs' final return) pl
 - ``necsa_over_training_GAME.png``: NECSA's diagnostics per life (``episodes.csv``) against the env
   step, smoothed over a window of lives, one line per seed: hit rate, patterns in memory, mean
   signed delta, fraction of changed rewards raised, mean |delta| / mean |reward|;
-- ``necsa_over_training.json``: the same per fifth of training, for the text of BENCHMARKS.md.
+- ``necsa_over_training.json``: the same per fifth of training, for the text of BENCHMARKS.md, with
+  ``delta_return_rho``: Spearman's rank correlation, over the fifth's lives that had a revision,
+  between a life's mean signed delta and its raw return (the revision uses the memory as it stood
+  before the life, SPEC 6, so the life's own return is not in it): near 0 with a one-signed mean is
+  an offset; clearly positive, a revision that follows the outcome.
 """
 
 from __future__ import annotations
@@ -120,6 +124,7 @@ def write_atari_figures(runs_dir: Path, report_dir: Path, fifths: int = 5) -> No
     import matplotlib.pyplot as plt
     import numpy as np
     import pandas as pd
+    from scipy.stats import spearmanr
 
     from necsa.experiments.report.runs import by_method, load_runs
     from necsa.experiments.report.statistics import ATARI_RANDOM, bootstrap_band, common_curves
@@ -168,11 +173,14 @@ def write_atari_figures(runs_dir: Path, report_dir: Path, fifths: int = 5) -> No
                 if not len(sel):
                     continue
                 reward = (sel["raw_return"].abs() / sel["length"].clip(lower=1)).mean()
+                revised = sel[sel["mean_abs_delta"] > 0]
+                rho = spearmanr(revised["mean_delta"], revised["raw_return"])[0] if len(revised) > 2 else np.nan
                 rows.append(dict(
                     steps=f"{a / 1000:g}k-{b / 1000:g}k", lives=len(sel), hit_rate=float(sel["hit_rate"].mean()),
                     patterns=int(sel["patterns"].iloc[-1]), mean_delta=float(sel["mean_delta"].mean()),
                     positive_fraction=float(sel["positive_fraction"].mean()),
                     delta_share=float(sel["mean_abs_delta"].mean() / reward) if reward else float("nan"),
+                    revised_lives=len(revised), delta_return_rho=float(rho),
                 ))  # fmt: skip
             per_run[label] = rows
         axes[0].set_title(f"{game}: NECSA per life (rolling mean of 50 lives)")
