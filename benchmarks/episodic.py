@@ -174,7 +174,7 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
         cells = []
         for column in COLUMNS:
             c = row[column]
-            here = f"{c['final_mean']:.0f} +- {c['final_std']:.0f} ({c['seeds']})" if c["seeds"] else "not run"
+            here = f"{_pm(c)} ({c['seeds']})" if c["seeds"] else "not run"
             cells.append(f"{here} / paper {c['paper']}" if c.get("paper") is not None else here)
         md.append(f"| {env} | " + " | ".join(cells) + " |")
     md.append(
@@ -189,12 +189,17 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
         extra = [k for k in row if k not in COLUMNS and not k.startswith("EMAC published")]
         for k in extra:
             c = row[k]
-            md.append(f"\n{env}, {k}: {c['final_mean']:.0f} +- {c['final_std']:.0f} ({c['seeds']} seeds)")
+            md.append(f"\n{env}, {k}: {_pm(c)} ({c['seeds']} seed{'s' if c['seeds'] > 1 else ''})")
             if "inside_spread" in c:
                 md[-1] += (f", {'inside' if c['inside_spread'] else 'outside'} the published spread: the EMAC "
                            f"column is EMAC on {env}, the task of this table")  # fmt: skip
     (report / "paper_table.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+
+
+def _pm(c: dict) -> str:
+    """A paper-table cell's ``mean +- std`` over seeds (the mean alone for one seed)."""
+    return f"{c['final_mean']:.0f}" + (f" +- {c['final_std']:.0f}" if c["seeds"] > 1 else "")
 
 
 def check_groups(out: str, check_out: str) -> dict[str, list]:

@@ -117,3 +117,21 @@ def test_atari_scores_are_normalised_from_the_published_random_score():
     scores, tasks, refs = normalized_scores(runs, normalize="runs")
     assert refs["ALE/Qbert-v5"] == {"random": 163.9, "reference": 500.0}
     assert np.allclose(scores["TD3"], 1.0)  # (the helper labels the runs as TD3)
+
+
+def test_one_run_per_task_shows_no_spread_and_no_interval():
+    """A std over one seed is 0 and a bootstrap over one run per task repeats it: the tables say the
+    mean alone and that there is no interval, instead of ``+- 0.0`` and ``[x, x]``."""
+    from necsa.experiments.report.tables import aggregates_markdown, pm
+
+    assert pm({"n": 1, "mean": 862.4, "std": 0.0}) == "862.4"
+    assert pm({"n": 3, "mean": 862.4, "std": 10.0}) == "862.4 +- 10.0"
+    s = {"TD3": scores(0), "GEM-TD3": scores(1)[:1]}
+    agg = aggregates(s, reps=100, against="TD3")
+    assert agg["probability_of_improvement"]["GEM-TD3 > TD3"]["runs_per_task"] == 1
+    md = aggregates_markdown(agg, s, "final return", ["A", "B"])
+    gem = next(line for line in md.splitlines() if line.startswith("| GEM-TD3 |"))
+    td3 = next(line for line in md.splitlines() if line.startswith("| TD3 |"))
+    assert gem.count("(1 run per task: no interval)") == 2 and "[" not in gem
+    assert td3.count("[") == 2
+    assert "P(GEM-TD3 > TD3) = " in md and md.split("P(GEM-TD3 > TD3) = ")[1].splitlines()[0].endswith("no interval)")

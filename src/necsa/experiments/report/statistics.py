@@ -302,8 +302,10 @@ def aggregates(
     if pairs:
         p, pci = estimates(pairs, metrics.probability_of_improvement)
         out["probability_of_improvement"] = {
-            k: {"p": float(np.ravel(p[k])[0]), "ci": np.ravel(pci[k]).astype(float).tolist()} for k in pairs
-        }
+            k: {"p": float(np.ravel(p[k])[0]), "ci": np.ravel(pci[k]).astype(float).tolist(),
+                "runs_per_task": int(min(x.shape[0] for x in pairs[k]))}
+            for k in pairs
+        }  # fmt: skip
     return out
 
 

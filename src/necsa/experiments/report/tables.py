@@ -15,9 +15,17 @@ __all__ = ["pm", "aggregates_markdown", "diagnostics_table", "markdown_table"]
 
 # ----------------------------------------------------------------------------------------- writing
 def pm(s: dict[str, float], digits: int = 1) -> str:
+    """``mean +- std`` over seeds; the mean alone for one seed (a std of one value is no spread)."""
     if not s["n"]:
         return "n/a"
+    if s["n"] == 1:
+        return f"{s['mean']:.{digits}f}"
     return f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
+
+
+def _interval(lo: float, hi: float, runs_per_task: int) -> str:
+    """``[lo, hi]``, or why there is none: a bootstrap over one run per task repeats that run."""
+    return f"[{lo:.3f}, {hi:.3f}]" if runs_per_task > 1 else "(1 run per task: no interval)"
 
 
 def aggregates_markdown(agg: dict, scores: dict[str, np.ndarray], what: str, tasks: list[str]) -> str:
@@ -28,12 +36,13 @@ def aggregates_markdown(agg: dict, scores: dict[str, np.ndarray], what: str, tas
     md.append("| method | runs per task | IQM [95% CI] | mean [95% CI] |\n|---|---|---|---|\n")
     for m in sorted(scores):
         a = agg[m]
+        n = a["runs_per_task"]
         md.append(
-            f"| {m} | {a['runs_per_task']} | {a['iqm']:.3f} [{a['iqm_ci'][0]:.3f}, {a['iqm_ci'][1]:.3f}] | "
-            f"{a['mean']:.3f} [{a['mean_ci'][0]:.3f}, {a['mean_ci'][1]:.3f}] |\n"
+            f"| {m} | {n} | {a['iqm']:.3f} {_interval(*a['iqm_ci'], n)} | "
+            f"{a['mean']:.3f} {_interval(*a['mean_ci'], n)} |\n"
         )
     for k, v in agg.get("probability_of_improvement", {}).items():
-        md.append(f"\nP({k}) = {v['p']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}]\n")
+        md.append(f"\nP({k}) = {v['p']:.3f} {_interval(*v['ci'], v.get('runs_per_task', 2))}\n")
     return "".join(md)
 
 
