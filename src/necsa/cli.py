@@ -185,7 +185,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     result = run_sweep(configs, workers=workers, ray_address=args.ray or spec.get("ray"), progress=not args.quiet)
     print(f"sweep {out}: {result}")
     for name in result.failed:
-        print(f"  failed: {name} (see {name}/error.txt and log.txt)")
+        if result.status[name] == "busy":
+            print(f"  busy: {name} (another process holds its lock and is training it; run the sweep again later)")
+        else:
+            print(f"  failed: {name} (see {name}/error.txt and log.txt)")
     return 1 if result.failed else 0
 
 

@@ -157,6 +157,26 @@ def test_train_and_sweep_refuse_a_run_directory_another_process_writes(held, cap
     assert tree(run_dir) == before  # neither wrote anything
 
 
+def test_a_sweep_reports_a_run_another_process_trains_as_busy_not_failed(tmp_path, capsys):
+    """Two sweeps over one --out share the work (run locks): the run the other holds is ``busy``, with
+    no error.txt to point at; the sweep still exits 1, as not every run finished here."""
+    out = tmp_path / "sweep"
+    run_dir = out / "InvertedPendulum-v5-td3-0"
+    proc = subprocess.Popen([sys.executable, "-c", LOCK_HOLDER, str(run_dir)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        # the locked run never starts: no training flags needed
+        argv = ["sweep", "--env", "InvertedPendulum-v5", "--necsa", "off", "--seeds", "0", "--steps", "300",
+                "--workers", "1", "--quiet", "--out", str(out)]  # fmt: skip
+        assert main(argv) == 1
+    finally:
+        proc.kill()
+        proc.wait()
+    printed = capsys.readouterr().out
+    assert "1 busy" in printed and f"busy: {run_dir}" in printed and "failed:" not in printed
+    assert not (run_dir / "error.txt").exists()
+
+
 def test_two_train_processes_on_one_out(tmp_path):
     """The second `necsa train` on the same --out is refused at once, naming the first; the first
     finishes alone, and its directory is one run."""

@@ -377,6 +377,7 @@ class SweepResult:
 
     @property
     def failed(self) -> list[str]:
+        """Runs that did not finish here: those that failed and those another process was training."""
         return [name for name, s in self.status.items() if s in ("failed", "busy")]
 
     def __str__(self) -> str:
@@ -416,10 +417,11 @@ def run_sweep(
     def show(running: int) -> None:
         """Update the bar's counts when they change (a log file gets a line per change, not per poll)."""
         done = sum(s in ("finished", "skipped") for s in status.values())
-        failed = sum(s in ("failed", "busy") for s in status.values())
-        if (running, done, failed) != shown[0]:
-            shown[0] = (running, done, failed)
-            bar.set_postfix(running=running, done=done, failed=failed)
+        busy = sum(s == "busy" for s in status.values())  # locked by another process: not a failure
+        failed = sum(s == "failed" for s in status.values())
+        if (running, done, busy, failed) != shown[0]:
+            shown[0] = (running, done, busy, failed)
+            bar.set_postfix(running=running, done=done, **({"busy": busy} if busy else {}), failed=failed)
 
     show(0)
     try:
