@@ -198,8 +198,10 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
 
 
 def _pm(c: dict) -> str:
-    """A paper-table cell's ``mean +- std`` over seeds (the mean alone for one seed)."""
-    return f"{c['final_mean']:.0f}" + (f" +- {c['final_std']:.0f}" if c["seeds"] > 1 else "")
+    """A paper-table cell's ``mean +- std`` over seeds, formatted as ``necsa report``'s tables do."""
+    from necsa.experiments.report.tables import pm
+
+    return pm({"n": c["seeds"], "mean": c["final_mean"], "std": c["final_std"]}, digits=0)
 
 
 def check_groups(out: str, check_out: str) -> dict[str, list]:

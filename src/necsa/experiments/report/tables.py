@@ -42,7 +42,7 @@ def aggregates_markdown(agg: dict, scores: dict[str, np.ndarray], what: str, tas
             f"{a['mean']:.3f} {_interval(*a['mean_ci'], n)} |\n"
         )
     for k, v in agg.get("probability_of_improvement", {}).items():
-        md.append(f"\nP({k}) = {v['p']:.3f} {_interval(*v['ci'], v.get('runs_per_task', 2))}\n")
+        md.append(f"\nP({k}) = {v['p']:.3f} {_interval(*v['ci'], v['runs_per_task'])}\n")
     return "".join(md)
 
 
