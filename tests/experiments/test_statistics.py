@@ -135,3 +135,56 @@ def test_one_run_per_task_shows_no_spread_and_no_interval():
     assert gem.count("(1 run per task: no interval)") == 2 and "[" not in gem
     assert td3.count("[") == 2
     assert "P(GEM-TD3 > TD3) = " in md and md.split("P(GEM-TD3 > TD3) = ")[1].splitlines()[0].endswith("no interval)")
+
+
+def test_a_method_on_fewer_tasks_gets_the_common_aggregate_and_the_others_keep_their_wider_one():
+    """An arm run on one task narrows the tasks every method has to that one; the methods with both
+    tasks keep an aggregate over both beside it (the figures they had before the arm came in), and
+    the report says which methods each aggregate leaves out."""
+    from necsa.experiments.report.statistics import wider_task_sets
+
+    runs = [_run(env, s, necsa, [100.0 * s + 50.0 * necsa + 10.0 * (env == "Walker2d-v5")] * 3, 0.0)
+            for s in range(3) for env in ("Hopper-v5", "Walker2d-v5") for necsa in (True, False)]  # fmt: skip
+    before, tasks, _ = normalized_scores(runs)
+    assert tasks == ["Hopper-v5", "Walker2d-v5"] and wider_task_sets(runs) == []
+    arm = []
+    for s in range(3):
+        r = _run("Hopper-v5", s, True, [500.0] * 3, 0.0)
+        r.label = "NECSA-TD3 (order=1)"
+        arm.append(r)
+    common, tasks, refs = normalized_scores(runs + arm)
+    assert tasks == ["Hopper-v5"] and set(common) == {"TD3", "NECSA-TD3", "NECSA-TD3 (order=1)"}
+    assert "none of NECSA-TD3 (order=1)" in refs["Walker2d-v5"]["skipped"]
+    assert wider_task_sets(runs + arm) == [["Hopper-v5", "Walker2d-v5"]]
+    wide, tasks, _ = normalized_scores(runs + arm, tasks=["Hopper-v5", "Walker2d-v5"])
+    assert tasks == ["Hopper-v5", "Walker2d-v5"] and set(wide) == {"TD3", "NECSA-TD3"}
+    for m in wide:
+        np.testing.assert_array_equal(wide[m], before[m])
+    # a wider set only one method covers is no comparison: no aggregate over it
+    lone = [_run(env, s, True, [7.0] * 3, 0.0) for s in range(2) for env in ("Hopper-v5", "Walker2d-v5")]
+    for r in lone:
+        r.label = "NECSA-TD3 (grid=9)"
+    assert wider_task_sets(arm + lone + [r for r in runs if r.env == "Hopper-v5"]) == []
+
+
+def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_path):
+    from necsa.experiments.report import _aggregate_block, _aggregates_markdown
+    from necsa.experiments.report.statistics import wider_task_sets
+
+    runs = [_run(env, s, necsa, [100.0 * s + 50.0 * necsa] * 3, 0.0)
+            for s in range(3) for env in ("Hopper-v5", "Walker2d-v5") for necsa in (True, False)]  # fmt: skip
+    arm = [_run("Hopper-v5", s, True, [500.0] * 3, 0.0) for s in range(3)]
+    for r in arm:
+        r.label = "NECSA-TD3 (order=1)"
+    (tasks,) = wider_task_sets(runs + arm)
+    block, figures = _aggregate_block(runs + arm, "anchors", 100, "TD3", tmp_path, tasks)
+    assert [p.name for p in figures] == ["aggregates_Hopper-v5_Walker2d-v5.png",
+                                         "aggregates_mean_over_curve_Hopper-v5_Walker2d-v5.png"]  # fmt: skip
+    assert all(p.is_file() for p in figures)
+    assert list(block["final"]["probability_of_improvement"]) == ["NECSA-TD3 > TD3"]
+    md = _aggregates_markdown(block, "anchors")
+    assert "## Aggregates over Hopper-v5, Walker2d-v5 (normalised final return, anchors)" in md
+    assert "NECSA-TD3 (order=1)" not in md
+    # against a method that lacks one of the tasks: no probabilities there, rather than other pairs
+    block, _ = _aggregate_block(runs + arm, "anchors", 100, "NECSA-TD3 (order=1)", tmp_path, tasks)
+    assert "probability_of_improvement" not in block["final"] and "TD3" in block["final"]

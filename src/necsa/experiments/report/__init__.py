@@ -14,7 +14,15 @@ from pathlib import Path
 from typing import Any
 
 from necsa.experiments.report.plots import plot_ablations, plot_aggregates, plot_curves, plot_density
-from necsa.experiments.report.runs import DIAGNOSTICS, Run, episode_diagnostics, load_runs, method_labels, read_rows
+from necsa.experiments.report.runs import (
+    DIAGNOSTICS,
+    Run,
+    episode_diagnostics,
+    file_name,
+    load_runs,
+    method_labels,
+    read_rows,
+)
 from necsa.experiments.report.statistics import (
     SCORES,
     TD3_REFERENCE,
@@ -24,6 +32,7 @@ from necsa.experiments.report.statistics import (
     parse_budgets,
     summarize,
     visit_density,
+    wider_task_sets,
 )
 from necsa.experiments.report.tables import aggregates_markdown, diagnostics_table, markdown_table, pm
 from necsa.io import atomic_write
@@ -59,6 +68,38 @@ def _describe_roots(roots: Sequence[str | os.PathLike]) -> str:
     return ", ".join(parts)
 
 
+def _aggregate_block(
+    runs: list[Run], normalize: str, reps: int, against: str | None, out: Path, tasks: list[str] | None = None
+) -> tuple[dict[str, Any], list[Path]]:
+    """The aggregates of the final return and of the mean over the curve, on the tasks every method has
+    (or on ``tasks``, for the methods that have all of them), and their figures."""
+    block: dict[str, Any] = {}
+    figures: list[Path] = []
+    suffix = "" if tasks is None else "_" + "_".join(map(file_name, tasks))
+    for key, score, what in (("final", "final", "final return"), ("mean_over_curve", "auc", "mean over the curve")):
+        sc, block["tasks"], block["refs"] = normalized_scores(runs, normalize, score=score, tasks=tasks)
+        if tasks is not None and against is not None and against not in sc:  # it lacks one of these tasks:
+            agg = aggregates(sc, reps=reps) if sc else {}  # no probabilities, rather than other pairs
+            agg.pop("probability_of_improvement", None)
+        else:
+            agg = aggregates(sc, reps=reps, against=against) if sc else {}
+        block[key], block[f"{key}_scores"] = agg, sc
+        if sc:
+            name = ("aggregates" if key == "final" else "aggregates_mean_over_curve") + suffix
+            what += "" if tasks is None else f", {len(tasks)} tasks"
+            profile = key == "final" and tasks is None
+            figures += plot_aggregates(sc, agg, out, reps=reps, what=what, name=name, profile=profile)
+    return block, figures
+
+
+def _aggregates_markdown(block: dict[str, Any], normalize: str) -> str:
+    return "".join(
+        aggregates_markdown(block[key], block[f"{key}_scores"], f"normalised {name}, {normalize}", block["tasks"])
+        for name, key in (("final return", "final"), ("mean over the curve", "mean_over_curve"))
+        if block[key]
+    )
+
+
 def write_report(
     root: str | os.PathLike | Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -80,22 +121,13 @@ def write_report(
     at = list(at)
     cells = summarize(runs, at)
     figures = plot_curves(runs, out, reps=reps)
-    scores, tasks, refs = normalized_scores(runs, normalize)
-    agg = aggregates(scores, reps=reps, against=against) if scores else {}
-    if scores:
-        figures += plot_aggregates(scores, agg, out, reps=reps)
-    auc_scores, _, _ = normalized_scores(runs, normalize, score="auc")
-    agg_auc = aggregates(auc_scores, reps=reps, against=against) if auc_scores else {}
-    if auc_scores:
-        figures += plot_aggregates(
-            auc_scores,
-            agg_auc,
-            out,
-            reps=reps,
-            what="mean over the curve",
-            name="aggregates_mean_over_curve",
-            profile=False,
-        )
+    main, more = _aggregate_block(runs, normalize, reps, against, out)
+    figures += more
+    wider = []  # a method with fewer tasks narrows the common set for every method: wider sets get their own
+    for tasks in wider_task_sets(runs, normalize):
+        block, more = _aggregate_block(runs, normalize, reps, against, out, tasks)
+        wider.append(block)
+        figures += more
     diag = diagnostics_table(runs)
     abl = ablations(runs)
     figures += plot_ablations(abl, runs, out)
@@ -107,9 +139,10 @@ def write_report(
         "runs": len(runs),
         "unfinished_included": include_unfinished,
         "table": [c.__dict__ for c in cells],
-        "normalization": {"method": normalize, "tasks": tasks, "per_task": refs},
-        "aggregates": agg,
-        "aggregates_mean_over_curve": agg_auc,
+        "normalization": {"method": normalize, "tasks": main["tasks"], "per_task": main["refs"]},
+        "aggregates": main["final"],
+        "aggregates_mean_over_curve": main["mean_over_curve"],
+        "aggregates_over_wider_task_sets": [{k: b[k] for k in ("tasks", "final", "mean_over_curve")} for b in wider],
         "diagnostics": diag,
         "ablations": abl,
         "visit_density": density,
@@ -118,12 +151,21 @@ def write_report(
     atomic_write(out / "report.json", json.dumps(report, indent=2))
     md = [f"# NECSA report: {root}\n\n", f"{len(runs)} runs. Returns are evaluation returns (mean over episodes).\n\n"]
     md.append(markdown_table(cells, at))
-    for name, a, sc in (("final return", agg, scores), ("mean over the curve", agg_auc, auc_scores)):
-        if a:
-            md.append(aggregates_markdown(a, sc, f"normalised {name}, {normalize}", tasks))
-    left_out = {e: r["skipped"] for e, r in refs.items() if "skipped" in r}
+    md.append(_aggregates_markdown(main, normalize))
+    left_out = {e: r["skipped"] for e, r in main["refs"].items() if "skipped" in r}
     if left_out:
-        md.append("\nLeft out of the aggregates: " + "; ".join(f"{e} ({why})" for e, why in left_out.items()) + ".\n")
+        md.append(
+            f"\nLeft out of the aggregates over {', '.join(main['tasks']) or 'the common tasks'}: "
+            + "; ".join(f"{e} ({why})" for e, why in left_out.items())
+            + (": see the aggregates over more tasks below" if wider else "")
+            + ".\n"
+        )
+    for block in wider:
+        md.append(_aggregates_markdown(block, normalize))
+        left = sorted({r.label for r in runs} - set(block["final_scores"]))
+        if left:
+            over = ", ".join(block["tasks"])
+            md.append(f"\nLeft out of the aggregates over {over}: {', '.join(left)} (not every one of these tasks).\n")
     if diag:
         md.append(
             "\n## What NECSA did (episodes after learning starts, length-weighted, mean +- std over seeds)\n\n"

@@ -23,7 +23,7 @@ import math
 import warnings
 import zlib
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +47,7 @@ __all__ = [
     "bootstrap_band",
     "SCORES",
     "normalized_scores",
+    "wider_task_sets",
     "aggregates",
     "ablations",
     "visit_density",
@@ -169,10 +170,34 @@ NOISE_MARGIN = 2.0  # --normalize runs: the baseline must beat random by this ma
 SCORES = {"final": Run.final, "auc": lambda r: float(r.returns.mean())}  # what is normalised and aggregated
 
 
+def _reference(runs: list[Run], env: str, normalize: str) -> dict[str, Any]:
+    """A task's scale: ``{"random", "reference"}``, or ``{"skipped": why}`` where it has none."""
+    # Atari runs log lives with clipped rewards, not game scores: their zero is the published random score
+    rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
+    random = ATARI_RANDOM.get(task_name(env), 0.0) if is_atari(env) else float(np.mean(rnd)) if rnd else 0.0
+    if normalize == "anchors":
+        ref = TD3_REFERENCE.get(task_name(env))
+        why = "no TD3 reference return (use --normalize runs)"
+    else:
+        base = [r.final() for r in runs if r.env == env and r.config["method"] == "none"]
+        ref = float(np.mean(base)) if base else None
+        why = "no baseline (--method none) runs"
+    if ref is not None and ref <= random:  # (score - random) / (ref - random) would flip sign
+        ref, why = None, f"the reference return {ref:.4g} is not above the random return {random:.4g}"
+    elif ref is not None and normalize == "runs" and len(base) > 1:
+        margin, se = ref - random, float(np.std(base, ddof=1) / np.sqrt(len(base)))
+        if margin < NOISE_MARGIN * se:  # dividing by a margin the seeds cannot tell from zero: noise scaled up
+            ref, why = None, (f"the baseline's mean final return {ref:.4g} is within {NOISE_MARGIN} standard "
+                              f"errors ({se:.3g}) of the random return {random:.4g}: no scale to normalise "
+                              "by (use --normalize anchors, or more seeds)")  # fmt: skip
+    return {"skipped": why} if ref is None else {"random": random, "reference": ref}
+
+
 def normalized_scores(
-    runs: list[Run], normalize: str = "anchors", score: str = "final"
+    runs: list[Run], normalize: str = "anchors", score: str = "final", tasks: Sequence[str] | None = None
 ) -> tuple[dict[str, np.ndarray], list[str], dict]:
-    """Per method a (runs, tasks) matrix of normalised scores, on the tasks every method has.
+    """Per method a (runs, tasks) matrix of normalised scores, on the tasks every method has; given
+    ``tasks`` (see :func:`wider_task_sets`), on those, for the methods that have runs of all of them.
 
     ``score``: ``final`` (the final return, mean of the last 3 evaluations) or ``auc`` (the mean
     over the learning curve). The reference is always the baseline's (or the anchor's) final return.
@@ -189,35 +214,18 @@ def normalized_scores(
         raise ValueError(f"--normalize must be anchors or runs, got {normalize!r}")
     groups = by_method(runs)
     methods = sorted({m for _, m in groups})
+    envs = sorted({e for e, _ in groups}) if tasks is None else list(tasks)
+    if tasks is not None:
+        methods = [m for m in methods if all((e, m) in groups for e in envs)]
     refs: dict[str, dict[str, Any]] = {}
-    tasks = []
-    for env in sorted({e for e, _ in groups}):
-        if not all((env, m) in groups for m in methods):
-            refs[env] = {"skipped": "not every method has runs of this task"}
-            continue
-        # Atari runs log lives with clipped rewards, not game scores: their zero is the published random score
-        rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
-        random = ATARI_RANDOM.get(task_name(env), 0.0) if is_atari(env) else float(np.mean(rnd)) if rnd else 0.0
-        if normalize == "anchors":
-            ref = TD3_REFERENCE.get(task_name(env))
-            why = "no TD3 reference return (use --normalize runs)"
-        else:
-            base = [r.final() for r in runs if r.env == env and r.config["method"] == "none"]
-            ref = float(np.mean(base)) if base else None
-            why = "no baseline (--method none) runs"
-        if ref is not None and ref <= random:  # (score - random) / (ref - random) would flip sign
-            ref, why = None, f"the reference return {ref:.4g} is not above the random return {random:.4g}"
-        elif ref is not None and normalize == "runs" and len(base) > 1:
-            margin, se = ref - random, float(np.std(base, ddof=1) / np.sqrt(len(base)))
-            if margin < NOISE_MARGIN * se:  # dividing by a margin the seeds cannot tell from zero: noise scaled up
-                ref, why = None, (f"the baseline's mean final return {ref:.4g} is within {NOISE_MARGIN} standard "
-                                  f"errors ({se:.3g}) of the random return {random:.4g}: no scale to normalise "
-                                  "by (use --normalize anchors, or more seeds)")  # fmt: skip
-        if ref is None:
-            refs[env] = {"skipped": why}
-            continue
-        refs[env] = {"random": random, "reference": ref}
-        tasks.append(env)
+    for env in envs:
+        missing = [m for m in methods if (env, m) not in groups]
+        refs[env] = (
+            {"skipped": "not every method has runs of this task: none of " + ", ".join(missing)}
+            if missing
+            else _reference(runs, env, normalize)
+        )
+    tasks = [e for e in envs if "skipped" not in refs[e]]
     if not tasks:
         return {}, [], refs
     scores = {}
@@ -229,6 +237,24 @@ def normalized_scores(
             cols.append((g - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
         scores[m] = np.stack(cols, axis=1)
     return scores, tasks, refs
+
+
+def wider_task_sets(runs: list[Run], normalize: str = "anchors") -> list[list[str]]:
+    """Sets of tasks wider than the one every method has, for aggregates over them beside it.
+
+    A method with runs of fewer tasks (an arm run on one task) narrows the common set for every
+    method; each set here is the normalisable tasks of some method, holds more than the common set
+    and is covered by at least two methods (so there is a comparison over it), widest first.
+    """
+    groups = by_method(runs)
+    methods = sorted({m for _, m in groups})
+    ok = [e for e in sorted({e for e, _ in groups}) if "skipped" not in _reference(runs, e, normalize)]
+    have = {m: frozenset(e for e in ok if (e, m) in groups) for m in methods}
+    if not have:
+        return []
+    common = frozenset.intersection(*have.values())
+    wider = {s for s in have.values() if s > common and sum(s <= t for t in have.values()) >= 2}
+    return [sorted(s) for s in sorted(wider, key=lambda s: (-len(s), sorted(s)))]
 
 
 @contextmanager
