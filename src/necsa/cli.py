@@ -198,6 +198,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     if not 1 <= args.reps <= 10**6:
         raise ValueError(f"--reps must be in [1, 1000000] (bootstrap resamples), got {args.reps}")
+    skipped: list[tuple[object, str]] = []  # (run directory, why)
     report = write_report(
         args.runs[0] if len(args.runs) == 1 else args.runs,
         args.out,
@@ -206,8 +207,11 @@ def cmd_report(args: argparse.Namespace) -> int:
         reps=args.reps,
         include_unfinished=args.include_unfinished,
         against=args.against,
+        on_skip=lambda d, why: skipped.append((d, why)),
     )
     print(f"{report['runs']} runs -> {args.out}/report.md, report.json and {len(report['figures'])} figures")
+    for d, why in skipped:
+        print(f"  not read: {d}: {why}", file=sys.stderr)
     return 0
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -108,12 +108,14 @@ def write_report(
     reps: int = 2000,
     include_unfinished: bool = False,
     against: str | None = None,
+    on_skip: Callable[[Path, str], None] | None = None,
 ) -> dict[str, Any]:
     """Read the runs under ``root`` (a directory, or several: run directories or directories of them)
     and write ``report.md``, ``report.json`` and the PNGs into ``out``. ``against``: a method's label
     (``TD3``): the probabilities of improvement are of every other method against it (default: of
-    each method on a backbone against the plain backbone)."""
-    runs = load_runs(root, include_unfinished=include_unfinished)
+    each method on a backbone against the plain backbone). ``on_skip(directory, why)`` hears of each
+    run directory the report does not read (see :func:`load_runs`)."""
+    runs = load_runs(root, include_unfinished=include_unfinished, on_skip=on_skip)
     if not isinstance(root, str | os.PathLike):
         root = _describe_roots(root)
     out = Path(out)

@@ -14,7 +14,7 @@ import math
 import os
 import warnings
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -181,23 +181,38 @@ def _recorded_config(run_dir: Path) -> dict[str, Any]:
     return config
 
 
-def load_runs(root: str | os.PathLike | Sequence[str | os.PathLike], include_unfinished: bool = False) -> list[Run]:
-    """Every run directory under ``root`` (``root`` itself may be one), or under each of several roots."""
+def load_runs(
+    root: str | os.PathLike | Sequence[str | os.PathLike],
+    include_unfinished: bool = False,
+    on_skip: Callable[[Path, str], None] | None = None,
+) -> list[Run]:
+    """Every run directory under ``root`` (``root`` itself may be one), or under each of several roots.
+
+    A directory with a ``config.json`` that is not read (unfinished, or nothing evaluated yet) is
+    passed to ``on_skip`` with the reason, so a caller can say what its report leaves out.
+    """
     roots = [Path(root)] if isinstance(root, str | os.PathLike) else [Path(r) for r in root]
     for r in roots:
         if not r.exists():
             raise ValueError(f"{r} does not exist")
+    not_read: dict[str, int] = defaultdict(int)
+
+    def skip(d: Path, why: str) -> None:
+        not_read[why] += 1
+        if on_skip is not None:
+            on_skip(d, why)
+
     runs = []
     found = sorted({c.resolve(): c for r in roots for c in r.rglob("config.json")}.values())
     for cfg in found:
         d = cfg.parent
-        if not (d / "eval.csv").exists():
-            continue
         finished = (d / "summary.json").exists()
         if not finished and not include_unfinished:
+            skip(d, "unfinished (no summary.json; --include-unfinished reads it)")
             continue
-        rows = read_rows(d / "eval.csv", live=not finished)
+        rows = read_rows(d / "eval.csv", live=not finished) if (d / "eval.csv").exists() else []
         if not rows:
+            skip(d, "no evaluation yet (eval.csv missing or empty)")
             continue
         config = _recorded_config(d)
         visits = _recorded_visits(d / "summary.json") if finished else None
@@ -225,9 +240,10 @@ def load_runs(root: str | os.PathLike | Sequence[str | os.PathLike], include_unf
             )
         )
     if not runs:
+        seen = "; ".join(f"{n} {why}" for why, n in not_read.items())
         raise ValueError(
             f"no finished runs under {', '.join(map(str, roots))} "
-            "(a run directory holds config.json, eval.csv, summary.json)"
+            f"(a run directory holds config.json, eval.csv, summary.json){': ' + seen if seen else ''}"
         )
     check_distinct(runs)
     method_labels(runs)
