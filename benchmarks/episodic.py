@@ -178,7 +178,8 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
             cells.append(f"{here} / paper {c['paper']}" if c.get("paper") is not None else here)
         md.append(f"| {env} | " + " | ".join(cells) + " |")
     md.append(
-        "\nOurs: return at 100k steps, mean +- std over seeds (seeds); paper: the NECSA paper's table, its budget."
+        "\nOurs: return at 100k steps, mean +- std over seeds (seeds; the population std, as EMAC's published "
+        "curves give it, where report.md's tables use ddof=1); paper: the NECSA paper's table, its budget."
     )
     for env, row in table.items():
         for key, c in row.items():
@@ -198,7 +199,7 @@ def write_paper_table(out: str, stage2: list[Path], report: Path, check_out: str
 
 
 def _pm(c: dict) -> str:
-    """A paper-table cell's ``mean +- std`` over seeds, formatted as ``necsa report``'s tables do."""
+    """A paper-table cell's ``mean +- std`` over seeds (population std) in ``necsa report``'s format."""
     from necsa.experiments.report.tables import pm
 
     return pm({"n": c["seeds"], "mean": c["final_mean"], "std": c["final_std"]}, digits=0)
