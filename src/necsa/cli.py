@@ -89,7 +89,7 @@ def _int_or_auto(text: str) -> int | str:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train a method (NECSA, EMAC, or none: the plain baseline) on a backbone: TD3/DDPG on MuJoCo, DQN/Rainbow on
+    """Train a method (NECSA, EMAC, GEM, or none: the plain baseline) on a backbone: TD3/DDPG on MuJoCo, DQN/Rainbow on
     Atari, DrQ-v2 on DMC."""
     import dataclasses
     import tomllib
