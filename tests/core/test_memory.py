@@ -124,3 +124,23 @@ def test_visit_histogram_counts_patterns_by_visits():
     assert m.visit_histogram().sum() == len(m) == 4
     with pytest.raises(ValueError, match="max_count"):
         m.visit_histogram(max_count=0)
+
+
+@pytest.mark.parametrize("epsilon", [0.1, 2.0])
+def test_revise_and_add_equals_deltas_then_add_episode(epsilon):
+    """The one-pass form gives the deltas and found mask the memory gives before the episode is added,
+    and leaves the memory as ``add_episode`` does (repeated keys, new keys, widening returns)."""
+    rng = np.random.default_rng(0)
+    one, two = EpisodicMemory(), EpisodicMemory()
+    for _ in range(30):
+        keys = rng.integers(0, 40, size=int(rng.integers(0, 25))).astype(np.uint64)
+        g = float(rng.normal(0.0, 100.0))
+        want = two.deltas(keys, epsilon)
+        two.add_episode(keys, g)
+        got = one.revise_and_add(keys, g, epsilon)
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-12)
+        a, b = one.state(), two.state()
+        np.testing.assert_array_equal(a.keys, b.keys)
+        np.testing.assert_array_equal(a.sums, b.sums)
+        assert (one.g_min, one.g_max, one.mean_score) == (two.g_min, two.g_max, two.mean_score)
