@@ -179,7 +179,9 @@ def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_pa
     (tasks,) = wider_task_sets(runs + arm)
     block, figures = _aggregate_block(runs + arm, "anchors", 100, "TD3", tmp_path, tasks)
     assert [p.name for p in figures] == ["aggregates_Hopper-v5_Walker2d-v5.png",
-                                         "aggregates_mean_over_curve_Hopper-v5_Walker2d-v5.png"]  # fmt: skip
+                                         "aggregates_mean_over_curve_Hopper-v5_Walker2d-v5.png",
+                                         "iqm_over_steps_Hopper-v5_Walker2d-v5.png"]  # fmt: skip
+    assert set(block["iqm_over_steps"]) == {"TD3", "NECSA-TD3"}
     assert all(p.is_file() for p in figures)
     assert list(block["final"]["probability_of_improvement"]) == ["NECSA-TD3 > TD3"]
     md = _aggregates_markdown(block, "anchors")
@@ -188,3 +190,36 @@ def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_pa
     # against a method that lacks one of the tasks: no probabilities there, rather than other pairs
     block, _ = _aggregate_block(runs + arm, "anchors", 100, "NECSA-TD3 (order=1)", tmp_path, tasks)
     assert "probability_of_improvement" not in block["final"] and "TD3" in block["final"]
+
+
+def test_iqm_over_steps_is_the_iqm_of_the_normalised_returns_at_each_step(tmp_path):
+    """rliable's sample-efficiency curve: at each evaluation step, the IQM over runs and tasks of the
+    returns normalised as the aggregates are, on the same runs (a method's smallest count per task)."""
+    from rliable import metrics
+
+    from necsa.experiments.report.plots import plot_iqm_over_steps
+    from necsa.experiments.report.statistics import iqm_over_steps, normalized_curves
+
+    rng = np.random.default_rng(0)
+    runs = [_run(env, s, necsa, list(rng.normal(100.0 * (1 + necsa), 30.0, size=4).cumsum()), 10.0)
+            for s in range(4) for env in ("Hopper-v5", "Walker2d-v5") for necsa in (True, False)]  # fmt: skip
+    runs = [r for r in runs if not (r.label == "NECSA-TD3" and r.env == "Walker2d-v5" and r.seed == 3)]
+    scores, tasks, refs = normalized_scores(runs)
+    curves = normalized_curves(runs, tasks, refs)
+    steps, x = curves["NECSA-TD3"]
+    assert steps.tolist() == [1000, 2000, 3000, 4000] and x.shape == (3, 2, 4)  # seeds 0-2 on both tasks
+    assert curves["TD3"][1].shape == (4, 2, 4)
+    got = iqm_over_steps(curves, reps=200)
+    for m in ("TD3", "NECSA-TD3"):
+        c = got[m]
+        want = [metrics.aggregate_iqm(curves[m][1][..., i]) for i in range(4)]
+        np.testing.assert_allclose(c["iqm"], want, rtol=1e-12)
+        assert all(lo <= p <= hi for lo, p, hi in zip(c["lo"], c["iqm"], c["hi"], strict=True))
+    # on the aggregates' scale: each task's returns as (return - random) / (reference - random)
+    for j, e in enumerate(tasks):
+        raw = np.array([r.returns[-1] for r in sorted(runs, key=lambda r: r.seed) if r.env == e and r.label == "TD3"])
+        scale = refs[e]["reference"] - refs[e]["random"]
+        np.testing.assert_allclose(curves["TD3"][1][:, j, -1], (raw - refs[e]["random"]) / scale)
+    assert iqm_over_steps(curves, reps=200) == got  # reproducible
+    (path,) = plot_iqm_over_steps(got, tasks, tmp_path, "iqm_over_steps")
+    assert path.is_file() and path.stat().st_size > 0

@@ -104,7 +104,7 @@ def test_local_sweep_then_report(tmp_path):
     assert again["visit_density"] == report["visit_density"]
     for name in report["figures"]:
         assert (tmp_path / "report" / name).stat().st_size > 1000
-    want = {"curves_InvertedPendulum-v5.png", "aggregates.png", "aggregates_mean_over_curve.png"}
+    want = {"curves_InvertedPendulum-v5.png", "aggregates.png", "aggregates_mean_over_curve.png", "iqm_over_steps.png"}
     assert want | {"performance_profile.png"} <= set(report["figures"])
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| InvertedPendulum-v5 | TD3 | 2 |" in md

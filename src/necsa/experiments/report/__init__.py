@@ -13,7 +13,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from necsa.experiments.report.plots import plot_ablations, plot_aggregates, plot_curves, plot_density
+from necsa.experiments.report.plots import (
+    plot_ablations,
+    plot_aggregates,
+    plot_curves,
+    plot_density,
+    plot_iqm_over_steps,
+)
 from necsa.experiments.report.runs import (
     DIAGNOSTICS,
     Run,
@@ -28,6 +34,8 @@ from necsa.experiments.report.statistics import (
     TD3_REFERENCE,
     ablations,
     aggregates,
+    iqm_over_steps,
+    normalized_curves,
     normalized_scores,
     parse_budgets,
     summarize,
@@ -89,6 +97,11 @@ def _aggregate_block(
             what += "" if tasks is None else f", {len(tasks)} tasks"
             profile = key == "final" and tasks is None
             figures += plot_aggregates(sc, agg, out, reps=reps, what=what, name=name, profile=profile)
+    curves = normalized_curves(runs, block["tasks"], block["refs"])
+    block["iqm_over_steps"] = iqm_over_steps(curves, reps=reps) if curves else {}
+    if block["iqm_over_steps"]:
+        unit = "frame" if {r.unit for r in runs} == {"frame"} else "step"
+        figures += plot_iqm_over_steps(block["iqm_over_steps"], block["tasks"], out, "iqm_over_steps" + suffix, unit)
     return block, figures
 
 
@@ -144,7 +157,10 @@ def write_report(
         "normalization": {"method": normalize, "tasks": main["tasks"], "per_task": main["refs"]},
         "aggregates": main["final"],
         "aggregates_mean_over_curve": main["mean_over_curve"],
-        "aggregates_over_wider_task_sets": [{k: b[k] for k in ("tasks", "final", "mean_over_curve")} for b in wider],
+        "iqm_over_steps": main["iqm_over_steps"],
+        "aggregates_over_wider_task_sets": [
+            {k: b[k] for k in ("tasks", "final", "mean_over_curve", "iqm_over_steps")} for b in wider
+        ],
         "diagnostics": diag,
         "ablations": abl,
         "visit_density": density,

@@ -12,7 +12,7 @@ from necsa.experiments.report.runs import Run, by_method, file_name, fmt_value
 from necsa.experiments.report.statistics import bootstrap_band, common_curves, global_seed
 from necsa.io import atomic_write
 
-__all__ = ["plot_curves", "plot_aggregates", "plot_ablations", "plot_density"]
+__all__ = ["plot_curves", "plot_iqm_over_steps", "plot_aggregates", "plot_ablations", "plot_density"]
 
 
 def _plt():
@@ -55,6 +55,29 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def plot_iqm_over_steps(
+    over_steps: dict[str, dict[str, list]], tasks: list[str], out: Path, name: str, unit: str = "step"
+) -> list[Path]:
+    """rliable's sample-efficiency curve in ``{name}.png``: per method the IQM of the normalised return at
+    each evaluation, over runs and ``tasks``, with its 95% stratified-bootstrap band."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m, c in over_steps.items():
+        (line,) = ax.plot(c["steps"], c["iqm"], label=f"{m} (n={c['runs_per_task']})")
+        ax.fill_between(c["steps"], c["lo"], c["hi"], color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("environment frames" if unit == "frame" else "environment steps")
+    ax.set_ylabel("IQM of the normalised return")
+    shown = ", ".join(tasks) if len(tasks) <= 3 else f"{len(tasks)} tasks"
+    ax.set_title(f"IQM over runs and tasks ({shown})\n95% stratified-bootstrap CI", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out / f"{name}.png"
+    _save(fig, path)
+    plt.close(fig)
+    return [path]
 
 
 def plot_aggregates(

@@ -48,6 +48,8 @@ __all__ = [
     "SCORES",
     "normalized_scores",
     "wider_task_sets",
+    "normalized_curves",
+    "iqm_over_steps",
     "aggregates",
     "ablations",
     "visit_density",
@@ -255,6 +257,51 @@ def wider_task_sets(runs: list[Run], normalize: str = "anchors") -> list[list[st
     common = frozenset.intersection(*have.values())
     wider = {s for s in have.values() if s > common and sum(s <= t for t in have.values()) >= 2}
     return [sorted(s) for s in sorted(wider, key=lambda s: (-len(s), sorted(s)))]
+
+
+def normalized_curves(runs: list[Run], tasks: Sequence[str], refs: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per method with runs of every one of ``tasks``: the evaluation steps all its chosen runs share and
+    the ``(runs, tasks, steps)`` array of their normalised returns there, on the scale of ``refs`` (from
+    :func:`normalized_scores`) and with the same runs (each method's smallest count, seeds in order)."""
+    groups = by_method(runs)
+    out = {}
+    for m in sorted({m for _, m in groups}):
+        if not tasks or not all((e, m) in groups for e in tasks):
+            continue
+        n = min(len(groups[(e, m)]) for e in tasks)
+        chosen = [groups[(e, m)][:n] for e in tasks]
+        steps, _ = common_curves([r for g in chosen for r in g])
+        if not steps.size:
+            continue
+        cols = []
+        for e, g in zip(tasks, chosen, strict=True):
+            curves = np.stack([r.returns[np.isin(r.steps, steps)] for r in g])
+            cols.append((curves - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
+        out[m] = (steps, np.stack(cols, axis=1))
+    return out
+
+
+def iqm_over_steps(
+    curves: dict[str, tuple[np.ndarray, np.ndarray]], reps: int = 2000, seed: int = 0
+) -> dict[str, dict[str, list]]:
+    """rliable's sample-efficiency curve: per method the IQM over runs and tasks of the normalised return
+    at each step, with stratified-bootstrap 95% intervals (``{"steps", "iqm", "lo", "hi", "runs_per_task"}``)."""
+    import scipy.stats
+    from rliable import library as rly
+
+    warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+
+    def iqm(x: np.ndarray) -> np.ndarray:  # metrics.aggregate_iqm at every step at once
+        return scipy.stats.trim_mean(x.reshape(-1, x.shape[-1]), proportiontocut=0.25, axis=0)
+
+    out = {}
+    for m, (steps, x) in curves.items():
+        with global_seed(_seed_for(seed, m + " over steps")):
+            point, ci = rly.get_interval_estimates({m: x}, iqm, reps=reps)
+        out[m] = {"steps": steps.tolist(), "iqm": point[m].astype(float).tolist(),
+                  "lo": ci[m][0].astype(float).tolist(), "hi": ci[m][1].astype(float).tolist(),
+                  "runs_per_task": int(x.shape[0])}  # fmt: skip
+    return out
 
 
 @contextmanager
