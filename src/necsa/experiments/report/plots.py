@@ -24,6 +24,19 @@ def _plt():
     return plt
 
 
+def _figure_with_legend(plt, n: int):
+    """A figure for ``n`` labelled lines: beyond four, wider, with the legend outside the axes."""
+    fig, ax = plt.subplots(figsize=(6, 4) if n <= 4 else (10, 4))
+    return fig, ax
+
+
+def _legend(ax, n: int) -> None:
+    if n <= 4:
+        ax.legend(fontsize=8)
+    else:  # inside, many labels hide the curves
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
 def _save(fig, path: Path) -> None:
     """A figure as PNG through the package's one writer (atomic, refuses non-files)."""
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
@@ -37,7 +50,7 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
     for (env, method), group in by_method(runs).items():
         by_env[env][method] = group
     for env, methods in by_env.items():
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = _figure_with_legend(plt, len(methods))
         for method, group in methods.items():
             steps, curves = common_curves(group)
             lo, hi = bootstrap_band(curves, reps)
@@ -47,7 +60,7 @@ def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
         ax.set_xlabel("environment frames" if units == {"frame"} else "environment steps")
         ax.set_ylabel("evaluation return")
         ax.set_title(f"{env}\nmean over seeds, 95% bootstrap CI", fontsize=10)
-        ax.legend(fontsize=8)
+        _legend(ax, len(methods))
         ax.grid(alpha=0.3)
         fig.tight_layout()
         path = out / f"curves_{file_name(env)}.png"
@@ -63,7 +76,7 @@ def plot_iqm_over_steps(
     """rliable's sample-efficiency curve in ``{name}.png``: per method the IQM of the normalised return at
     each evaluation, over runs and ``tasks``, with its 95% stratified-bootstrap band."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _figure_with_legend(plt, len(over_steps))
     for m, c in over_steps.items():
         (line,) = ax.plot(c["steps"], c["iqm"], label=f"{m} (n={c['runs_per_task']})")
         ax.fill_between(c["steps"], c["lo"], c["hi"], color=line.get_color(), alpha=0.2, linewidth=0)
@@ -71,7 +84,7 @@ def plot_iqm_over_steps(
     ax.set_ylabel("IQM of the normalised return")
     shown = ", ".join(tasks) if len(tasks) <= 3 else f"{len(tasks)} tasks"
     ax.set_title(f"IQM over runs and tasks ({shown})\n95% stratified-bootstrap CI", fontsize=10)
-    ax.legend(fontsize=8)
+    _legend(ax, len(over_steps))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     path = out / f"{name}.png"
