@@ -24,49 +24,48 @@ def _plt():
     return plt
 
 
-def _figure_with_legend(plt, n: int):
-    """A figure for ``n`` labelled lines: beyond four, wider, with the legend outside the axes."""
-    fig, ax = plt.subplots(figsize=(6, 4) if n <= 4 else (10, 4))
-    return fig, ax
-
-
-def _legend(ax, n: int) -> None:
-    if n <= 4:
-        ax.legend(fontsize=8)
-    else:  # inside, many labels hide the curves
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
-
-
 def _save(fig, path: Path) -> None:
     """A figure as PNG through the package's one writer (atomic, refuses non-files)."""
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
+def _bands(lines: list[tuple[str, Any, Any, Any, Any]], unit: str, ylabel: str, title: str, path: Path) -> Path:
+    """One PNG of labelled curves, each ``(label, x, y, lo, hi)`` with its band; beyond four labels the
+    figure is wider and the legend sits beside the axes (inside, many labels hide the curves)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4) if len(lines) <= 4 else (10, 4))
+    for label, x, y, lo, hi in lines:
+        (line,) = ax.plot(x, y, label=label)
+        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("environment frames" if unit == "frame" else "environment steps")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    if len(lines) <= 4:
+        ax.legend(fontsize=8)
+    else:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
 def plot_curves(runs: list[Run], out: Path, reps: int = 2000) -> list[Path]:
     """One PNG per task: the seed-mean curve of each method with a 95% bootstrap band over seeds."""
-    plt = _plt()
-    paths = []
     by_env: dict[str, dict[str, list[Run]]] = defaultdict(dict)
     for (env, method), group in by_method(runs).items():
         by_env[env][method] = group
+    paths = []
     for env, methods in by_env.items():
-        fig, ax = _figure_with_legend(plt, len(methods))
+        lines = []
         for method, group in methods.items():
             steps, curves = common_curves(group)
-            lo, hi = bootstrap_band(curves, reps)
-            (line,) = ax.plot(steps, curves.mean(axis=0), label=f"{method} (n={len(group)})")
-            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+            lines.append((f"{method} (n={len(group)})", steps, curves.mean(axis=0), *bootstrap_band(curves, reps)))
         units = {r.unit for group in methods.values() for r in group}
-        ax.set_xlabel("environment frames" if units == {"frame"} else "environment steps")
-        ax.set_ylabel("evaluation return")
-        ax.set_title(f"{env}\nmean over seeds, 95% bootstrap CI", fontsize=10)
-        _legend(ax, len(methods))
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
+        title = f"{env}\nmean over seeds, 95% bootstrap CI"
         path = out / f"curves_{file_name(env)}.png"
-        _save(fig, path)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_bands(lines, "frame" if units == {"frame"} else "step", "evaluation return", title, path))
     return paths
 
 
@@ -75,22 +74,10 @@ def plot_iqm_over_steps(
 ) -> list[Path]:
     """rliable's sample-efficiency curve in ``{name}.png``: per method the IQM of the normalised return at
     each evaluation, over runs and ``tasks``, with its 95% stratified-bootstrap band."""
-    plt = _plt()
-    fig, ax = _figure_with_legend(plt, len(over_steps))
-    for m, c in over_steps.items():
-        (line,) = ax.plot(c["steps"], c["iqm"], label=f"{m} (n={c['runs_per_task']})")
-        ax.fill_between(c["steps"], c["lo"], c["hi"], color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set_xlabel("environment frames" if unit == "frame" else "environment steps")
-    ax.set_ylabel("IQM of the normalised return")
+    lines = [(f"{m} (n={c['runs_per_task']})", c["steps"], c["iqm"], c["lo"], c["hi"]) for m, c in over_steps.items()]
     shown = ", ".join(tasks) if len(tasks) <= 3 else f"{len(tasks)} tasks"
-    ax.set_title(f"IQM over runs and tasks ({shown})\n95% stratified-bootstrap CI", fontsize=10)
-    _legend(ax, len(over_steps))
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = out / f"{name}.png"
-    _save(fig, path)
-    plt.close(fig)
-    return [path]
+    title = f"IQM over runs and tasks ({shown})\n95% stratified-bootstrap CI"
+    return [_bands(lines, unit, "IQM of the normalised return", title, out / f"{name}.png")]
 
 
 def plot_aggregates(
