@@ -232,13 +232,19 @@ def normalized_scores(
         return {}, [], refs
     scores = {}
     for m in methods:
-        n = min(len(groups[(e, m)]) for e in tasks)
-        cols = []
-        for e in tasks:
-            g = np.array([SCORES[score](r) for r in groups[(e, m)][:n]])
-            cols.append((g - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
+        cols = [_normalise(np.array([SCORES[score](r) for r in g]), refs[e]) for e, g in _chosen(groups, m, tasks)]
         scores[m] = np.stack(cols, axis=1)
     return scores, tasks, refs
+
+
+def _chosen(groups: dict[tuple[str, str], list[Run]], method: str, tasks: Sequence[str]) -> list[tuple[str, list[Run]]]:
+    """A method's runs of each task as the aggregates take them: its smallest count on any task, seeds in order."""
+    n = min(len(groups[(e, method)]) for e in tasks)
+    return [(e, groups[(e, method)][:n]) for e in tasks]
+
+
+def _normalise(x: np.ndarray, ref: dict[str, Any]) -> np.ndarray:
+    return (x - ref["random"]) / (ref["reference"] - ref["random"])
 
 
 def wider_task_sets(runs: list[Run], normalize: str = "anchors") -> list[list[str]]:
@@ -268,15 +274,11 @@ def normalized_curves(runs: list[Run], tasks: Sequence[str], refs: dict) -> dict
     for m in sorted({m for _, m in groups}):
         if not tasks or not all((e, m) in groups for e in tasks):
             continue
-        n = min(len(groups[(e, m)]) for e in tasks)
-        chosen = [groups[(e, m)][:n] for e in tasks]
-        steps, _ = common_curves([r for g in chosen for r in g])
+        chosen = _chosen(groups, m, tasks)
+        steps, _ = common_curves([r for _, g in chosen for r in g])
         if not steps.size:
             continue
-        cols = []
-        for e, g in zip(tasks, chosen, strict=True):
-            curves = np.stack([r.returns[np.isin(r.steps, steps)] for r in g])
-            cols.append((curves - refs[e]["random"]) / (refs[e]["reference"] - refs[e]["random"]))
+        cols = [_normalise(np.stack([r.returns[np.isin(r.steps, steps)] for r in g]), refs[e]) for e, g in chosen]
         out[m] = (steps, np.stack(cols, axis=1))
     return out
 
