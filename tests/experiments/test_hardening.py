@@ -275,20 +275,26 @@ def test_report_refuses_two_copies_of_one_run(tmp_path, capsys):
 
 
 def test_report_says_which_run_directories_it_did_not_read(tmp_path, capsys):
-    """An unfinished run, or one with nothing evaluated, is left out of a report: the report says so
-    (one line each), and with nothing readable the error says what it found instead of "no runs"."""
+    """An unfinished run, one with nothing evaluated, or one whose summary.json is damaged is left out
+    of a report: the report says so (one line each), and with nothing readable the error says what it
+    found instead of "no runs"."""
     root = tmp_path / "runs"
     _fake_run(root / "a-0", seed=0)
     _fake_run(root / "a-1", seed=1)
     (root / "a-1" / "summary.json").unlink()  # still training
     _fake_run(root / "a-2", seed=2)
     (root / "a-2" / "eval.csv").write_text("step,mean,std,min,max\n")  # finished, but never evaluated
+    _fake_run(root / "a-3", seed=3)
+    (root / "a-3" / "summary.json").write_text('{"final": ')  # damaged: not read as a finished run
     assert main(["report", str(root), "--out", str(tmp_path / "report"), "--reps", "50"]) == 0
     err = capsys.readouterr().err.splitlines()
     assert [line for line in err if "not read" in line] == [
         f"  not read: {root / 'a-1'}: unfinished (no summary.json; --include-unfinished reads it)",
         f"  not read: {root / 'a-2'}: no evaluation yet (eval.csv missing or empty)",
+        f"  not read: {root / 'a-3'}: summary.json is damaged (not a JSON object): restore it, or delete it "
+        "and read the run with --include-unfinished",
     ]
+    assert (root / "a-3" / "summary.json").read_text() == '{"final": '  # a report never writes into a run
     assert main(["report", str(root / "a-1"), "--out", str(tmp_path / "report2"), "--reps", "50"]) == 2
     assert "no finished runs" in (err := capsys.readouterr().err) and ": 1 unfinished (no summary.json" in err
 

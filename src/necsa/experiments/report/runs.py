@@ -188,8 +188,9 @@ def load_runs(
 ) -> list[Run]:
     """Every run directory under ``root`` (``root`` itself may be one), or under each of several roots.
 
-    A directory with a ``config.json`` that is not read (unfinished, or nothing evaluated yet) is
-    passed to ``on_skip`` with the reason, so a caller can say what its report leaves out.
+    A directory with a ``config.json`` that is not read (unfinished, nothing evaluated yet, or a
+    damaged ``summary.json``) is passed to ``on_skip`` with the reason, so a caller can say what its
+    report leaves out.
     """
     roots = [Path(root)] if isinstance(root, str | os.PathLike) else [Path(r) for r in root]
     for r in roots:
@@ -210,12 +211,17 @@ def load_runs(
         if not finished and not include_unfinished:
             skip(d, "unfinished (no summary.json; --include-unfinished reads it)")
             continue
+        summary = _read_summary(d / "summary.json") if finished else {}
+        if summary is None:
+            skip(d, "summary.json is damaged (not a JSON object): restore it, or delete it and read the run "
+                    "with --include-unfinished")  # fmt: skip
+            continue
         rows = read_rows(d / "eval.csv", live=not finished) if (d / "eval.csv").exists() else []
         if not rows:
             skip(d, "no evaluation yet (eval.csv missing or empty)")
             continue
         config = _recorded_config(d)
-        visits = _recorded_visits(d / "summary.json") if finished else None
+        visits = _recorded_visits(summary)
         unit = "frame" if "frame" in rows[0] else "step"
         random_return = math.nan
         diagnostics: dict[str, float] = {}
@@ -271,12 +277,19 @@ def check_distinct(runs: list[Run]) -> None:
             )
 
 
-def _recorded_visits(path: Path) -> list[float] | None:
-    """The visit histogram a run recorded in its summary; None when absent or not a list of counts."""
+def _read_summary(path: Path) -> dict[str, Any] | None:
+    """A finished run's summary.json; None when it cannot be read or is not a JSON object."""
     try:
-        v = json.loads(path.read_text()).get("visits")
-    except (OSError, ValueError, AttributeError):
-        return None  # unreadable: the report falls back to the saved memory
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return summary if isinstance(summary, dict) else None
+
+
+def _recorded_visits(summary: dict[str, Any]) -> list[float] | None:
+    """The visit histogram a run recorded in its summary; None when absent or not a list of counts
+    (the report then falls back to the saved memory)."""
+    v = summary.get("visits")
     ok = isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) and x >= 0 for x in v)
     return [float(x) for x in v] if ok and v else None
 
