@@ -255,10 +255,25 @@ def test_prioritised_sampling_follows_the_returns_once_the_learner_has_started()
 EMAC_SMALL = dict(SMALL, method="emac", steps=2000, learning_starts=300, checkpoint_every=500)
 
 
+def sb3_scalars(run_dir: Path) -> dict[str, np.ndarray]:
+    """What SB3's logger wrote to TensorBoard (``tb/sb3_1``), per tag in step order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tb" / "sb3_1"))
+    events.Reload()
+    return {tag: np.array([e.value for e in events.Scalars(tag)]) for tag in events.Tags()["scalars"]}
+
+
 def test_emac_run_fills_its_memory_and_resumes_identically(tmp_path):
     whole = train(TrainConfig(**EMAC_SMALL, out=str(tmp_path / "whole")))
     cfg = json.loads((whole / "config.json").read_text())
     assert (cfg["method"], cfg["algo"], cfg["emac_beta"], cfg["learning_rate"]) == ("emac", "ddpg", 0.5, 1e-3)
+    # the loss's two terms are logged beside it, and add up to it with the task's alpha
+    logged = sb3_scalars(whole)
+    td, mem, loss = logged["train/emac_td_loss"], logged["train/emac_memory_loss"], logged["train/critic_loss"]
+    assert len(loss) > 5 and len(td) == len(mem) == len(loss) == len(logged["train/q_values"])
+    np.testing.assert_allclose(loss, (1 - cfg["emac_alpha"]) * td + cfg["emac_alpha"] * mem, rtol=1e-5)
+    assert np.all(mem > 0) and np.all(np.isfinite(logged["train/emac_q_mem"]))
     eps = read_csv(whole / "episodes.csv")
     summary = json.loads((whole / "summary.json").read_text())
     finished = sum(int(r["length"]) for r in eps)
@@ -384,6 +399,8 @@ def test_gem_run_resumes_identically(tmp_path):
         64,
         "broadcast",
     )
+    logged = sb3_scalars(whole)  # the critics and the memory targets they are trained on, beside the losses
+    assert len(logged["train/q_values"]) == len(logged["train/gem_target"]) == len(logged["train/critic_loss"]) > 0
     killed = tmp_path / "killed"
     argv = ["train", "--env", "InvertedPendulum-v5", "--method", "gem", "--steps", "1500", "--learning-starts", "500",
             "--checkpoint-every", "500", "--eval-every", "400", "--eval-episodes", "2", "--hidden-sizes", "32", "32",

@@ -35,6 +35,9 @@ class LearnerHooks:
         """The critic loss of the batch: the sum over critics of the MSE to the target."""
         return sum(F.mse_loss(q, target_q) for q in current_q)
 
+    def record(self, logger: Any) -> None:
+        """At the end of each ``train`` call: log what the method's terms were (SB3's ``logger.record``)."""
+
 
 class _Hooked:
     """SB3's ``TD3.train`` with the two hooks (DDPG is TD3 with one critic, no delay, no smoothing)."""
@@ -44,7 +47,7 @@ class _Hooked:
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        actor_losses, critic_losses = [], []
+        actor_losses, critic_losses, q_values = [], [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
@@ -61,6 +64,7 @@ class _Hooked:
             current_q_values = self.critic(replay_data.observations, replay_data.actions)
             critic_loss = self.hooks.critic_loss(replay_data, current_q_values, target_q_values)
             critic_losses.append(critic_loss.item())
+            q_values.append(current_q_values[0].mean().item())
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
@@ -80,6 +84,8 @@ class _Hooked:
         if len(actor_losses) > 0:
             self.logger.record("train/actor_loss", np.mean(actor_losses))
         self.logger.record("train/critic_loss", np.mean(critic_losses))
+        self.logger.record("train/q_values", np.mean(q_values))  # the first critic on the batches (CleanRL's)
+        self.hooks.record(self.logger)
 
 
 class HookedTD3(_Hooked, TD3):

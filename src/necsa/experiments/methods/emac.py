@@ -170,6 +170,7 @@ class EmacHooks:
     def __init__(self, alpha: float, k: int) -> None:
         self.alpha, self.k = float(alpha), int(k)
         self.buffer = None  # EmacReplayBuffer (EmacMethod.attach)
+        self._terms: list[tuple[float, float, float]] = []  # per update: TD term, memory term, mean Q_mem
 
     def critic_target(self, data, target_q):
         return target_q
@@ -181,7 +182,20 @@ class EmacHooks:
         q_mem = torch.as_tensor(self.buffer.memory_values(self.k), dtype=target_q.dtype, device=target_q.device)
         q_mem = q_mem.reshape(target_q.shape)
         a = self.alpha
-        return sum((1 - a) * F.mse_loss(q, target_q) + a * F.mse_loss(q, q_mem) for q in current_q)
+        td = [F.mse_loss(q, target_q) for q in current_q]
+        mem = [F.mse_loss(q, q_mem) for q in current_q]
+        self._terms.append((sum(t.item() for t in td), sum(m.item() for m in mem), q_mem.mean().item()))
+        return sum((1 - a) * t + a * m for t, m in zip(td, mem, strict=True))
+
+    def record(self, logger) -> None:
+        """The two terms of the loss, unweighted (``critic_loss = (1 - alpha) td + alpha memory``), and
+        the mean ``Q_mem``, averaged over the updates since the last call."""
+        if self._terms:
+            td, mem, q_mem = np.mean(self._terms, axis=0)
+            logger.record("train/emac_td_loss", td)
+            logger.record("train/emac_memory_loss", mem)
+            logger.record("train/emac_q_mem", q_mem)
+        self._terms = []
 
 
 class EmacMethod(BufferMemoryMethod):

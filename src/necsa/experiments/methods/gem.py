@@ -296,7 +296,7 @@ def gem_learner_class() -> type:
             polyak_update(self.actor.parameters(), self.actor_target.parameters(), rate)
             buf = self.replay_buffer
             buf.refresh(self._state_values)
-            critic_losses, actor_losses = [], []
+            critic_losses, actor_losses, q_values, targets = [], [], [], []
             for _ in range(gradient_steps):
                 self._n_updates += 1
                 data = buf.sample(batch_size, env=self._vec_normalize_env)
@@ -304,6 +304,8 @@ def gem_learner_class() -> type:
                 q = th.stack(self.critic(data.observations, data.actions))  # (4, B, 1)
                 critic_loss = gem_critic_loss(q, y, self.pairing)
                 critic_losses.append(critic_loss.item())
+                q_values.append(q.mean().item())
+                targets.append(y.mean().item())
                 self.critic.optimizer.zero_grad()
                 critic_loss.backward()
                 self.critic.optimizer.step()
@@ -318,6 +320,8 @@ def gem_learner_class() -> type:
             if actor_losses:
                 self.logger.record("train/actor_loss", np.mean(actor_losses))
             self.logger.record("train/critic_loss", np.mean(critic_losses))
+            self.logger.record("train/q_values", np.mean(q_values))  # the four critics on the batches
+            self.logger.record("train/gem_target", np.mean(targets))  # the memory's (R_A, R_B) on the batches
 
         def _state_values(self, next_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             """``min(Q'1, Q'2)`` and ``min(Q'3, Q'4)`` at smoothed target actions, for each state."""
