@@ -17,7 +17,7 @@ from necsa.cli import main  # noqa: E402
 from necsa.experiments.atari import make_atari_env  # noqa: E402
 from necsa.experiments.report import write_report  # noqa: E402
 from necsa.experiments.train import TrainConfig, build_core, train  # noqa: E402
-from tests.experiments.test_train import kill_after_first_checkpoint, read_csv, same_policy  # noqa: E402
+from tests.experiments.test_train import kill_after_first_checkpoint, read_csv, same_policy, tb_scalars  # noqa: E402
 
 GAME = "ALE/SpaceInvaders-v5"  # random play ends a game in a few hundred steps, without FIRE
 SMALL = dict(
@@ -198,6 +198,8 @@ def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):
     assert json.loads((killed / "summary.json").read_text())["resumed_at"] == [1000]
     cfg = json.loads((killed / "config.json").read_text())
     assert (cfg["algo"], cfg["learning_rate"], cfg["n_steps"], cfg["train_freq"]) == ("rainbow", 6.25e-5, 3, 10)
+    (loss,) = tb_scalars(killed / "tb" / "run_1")["train/loss"]  # Tianshou's loss, averaged over 1600-2000
+    assert np.isfinite(loss) and loss > 0
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,7 @@ pytest.importorskip("dm_control")
 from necsa import Necsa  # noqa: E402
 from necsa.cli import main  # noqa: E402
 from necsa.experiments.train import TrainConfig, build_core, train  # noqa: E402
+from tests.experiments.test_train import tb_scalars  # noqa: E402
 
 TASK = "dm_control/cartpole-balance-v0"
 # one episode is 1000 frames (500 agent steps); tiny batches keep the conv updates cheap on CPU
@@ -98,6 +99,9 @@ def test_baseline_drqv2_run_learns_and_revises_nothing(tmp_path, monkeypatch):
     assert row["raw_return"] == row["revised_return"] and int(row["length"]) == 500
     assert [int(r["frame"]) for r in read_csv(run / "eval.csv")] == [1000, 1200]
     assert json.loads((run / "summary.json").read_text())["unit"] == "frame"
+    logged = tb_scalars(run / "tb" / "run_1")  # the updates' diagnostics (DrQ-v2 is ours: it logs them itself)
+    assert {"train/critic_loss", "train/actor_loss", "train/q_values", "train/target_q"} <= logged.keys()
+    assert all(np.isfinite(v).all() and len(v) == 1 for k, v in logged.items() if k.startswith("train/"))
 
 
 def test_drqv2_resume_after_sigkill_is_identical(tmp_path):

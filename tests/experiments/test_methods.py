@@ -21,7 +21,7 @@ from necsa.experiments.config import TrainConfig, config_from_record
 from necsa.experiments.methods.base import Method
 from necsa.experiments.methods.emac import EMAC_TASKS, emac_buffer_class, memory_returns
 from necsa.experiments.train import train
-from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, read_csv, same_policy
+from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, read_csv, same_policy, tb_scalars
 
 SRC = Path(__file__).resolve().parents[2] / "src" / "necsa"
 
@@ -255,21 +255,12 @@ def test_prioritised_sampling_follows_the_returns_once_the_learner_has_started()
 EMAC_SMALL = dict(SMALL, method="emac", steps=2000, learning_starts=300, checkpoint_every=500)
 
 
-def sb3_scalars(run_dir: Path) -> dict[str, np.ndarray]:
-    """What SB3's logger wrote to TensorBoard (``tb/sb3_1``), per tag in step order."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(run_dir / "tb" / "sb3_1"))
-    events.Reload()
-    return {tag: np.array([e.value for e in events.Scalars(tag)]) for tag in events.Tags()["scalars"]}
-
-
 def test_emac_run_fills_its_memory_and_resumes_identically(tmp_path):
     whole = train(TrainConfig(**EMAC_SMALL, out=str(tmp_path / "whole")))
     cfg = json.loads((whole / "config.json").read_text())
     assert (cfg["method"], cfg["algo"], cfg["emac_beta"], cfg["learning_rate"]) == ("emac", "ddpg", 0.5, 1e-3)
     # the loss's two terms are logged beside it, and add up to it with the task's alpha
-    logged = sb3_scalars(whole)
+    logged = tb_scalars(whole / "tb" / "sb3_1")
     td, mem, loss = logged["train/emac_td_loss"], logged["train/emac_memory_loss"], logged["train/critic_loss"]
     assert len(loss) > 5 and len(td) == len(mem) == len(loss) == len(logged["train/q_values"])
     np.testing.assert_allclose(loss, (1 - cfg["emac_alpha"]) * td + cfg["emac_alpha"] * mem, rtol=1e-5)
@@ -399,7 +390,7 @@ def test_gem_run_resumes_identically(tmp_path):
         64,
         "broadcast",
     )
-    logged = sb3_scalars(whole)  # the critics and the memory targets they are trained on, beside the losses
+    logged = tb_scalars(whole / "tb" / "sb3_1")  # the critics and the memory targets they are trained on
     assert len(logged["train/q_values"]) == len(logged["train/gem_target"]) == len(logged["train/critic_loss"]) > 0
     killed = tmp_path / "killed"
     argv = ["train", "--env", "InvertedPendulum-v5", "--method", "gem", "--steps", "1500", "--learning-starts", "500",

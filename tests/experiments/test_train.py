@@ -127,6 +127,15 @@ def test_config_file_and_unknown_keys(tmp_path, capsys):
     assert "unknown settings grdi" in capsys.readouterr().err
 
 
+def tb_scalars(directory) -> dict[str, np.ndarray]:
+    """The scalars of the TensorBoard event files in ``directory``, per tag in step order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(directory))
+    events.Reload()
+    return {tag: np.array([e.value for e in events.Scalars(tag)]) for tag in events.Tags()["scalars"]}
+
+
 def same_policy(a, b):
     import torch
 

@@ -315,7 +315,8 @@ class DrQv2Backbone:
                 action.uniform_(-1.0, 1.0)
         return action.cpu().numpy()[0]
 
-    def update(self) -> None:
+    def update(self) -> dict[str, float]:
+        """One update of the critic (and encoder), the actor and the target critic; its diagnostics."""
         c = self.config
         obs, action, reward, discount, next_obs = self.buffer.sample(c.batch_size, c.n_steps, c.gamma, self.rng)
         obs, next_obs = random_shift(self._tensor(obs)), random_shift(self._tensor(next_obs))
@@ -341,6 +342,8 @@ class DrQv2Backbone:
         with torch.no_grad():
             for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
                 tp.data.lerp_(p.data, c.tau)
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q_values": q1.mean().item(),
+                "target_q": target.mean().item()}  # fmt: skip
 
     @torch.no_grad()
     def features(self, stacks: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -381,7 +384,7 @@ class DrQv2Backbone:
         while self.step < c.steps:
             action = self.act(self.obs, explore=True)
             if self.step >= c.learning_starts and self.step % c.train_freq == 0:
-                self.update()
+                run.learned(self.update(), self.step)
             self.obs, reward, terminated, truncated, _ = self.env.step(action)
             self.buffer.add(action, reward, terminated, self.obs)
             self.step += ACTION_REPEAT

@@ -125,7 +125,8 @@ class RainbowBackbone:
             with policy_within_training_step(policy):
                 stats = self.train_collector.collect(n_step=n, random=step < config.learning_starts)
                 if step + n > config.learning_starts:
-                    algorithm.update(buffer=buffer, sample_size=config.batch_size)
+                    learned = algorithm.update(buffer=buffer, sample_size=config.batch_size)
+                    run.learned({"loss": learned.loss}, step + n)
             self.step = step = step + n
             if method.logs_episodes:
                 for rec in method.pop_episodes(buffer):

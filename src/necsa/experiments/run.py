@@ -8,8 +8,9 @@ policy, the NECSA memory and ``summary.json`` (written last: it marks the run fi
 A backbone (SB3 TD3/DDPG/DQN in ``sb3.py``, Tianshou Rainbow in ``rainbow.py``, DrQ-v2 in
 ``drqv2.py``) implements :class:`Backbone`: it is built from the config and the method, trains until
 the run's last step, calling :meth:`Run.episode` for each finished episode and :meth:`Run.advanced`
-after each chunk of env steps is stored, evaluates a number of episodes, and saves and restores its
-state in a checkpoint directory. :func:`execute` does everything else:
+after each chunk of env steps is stored (and :meth:`Run.learned` with each update's losses where its
+library does not log them), evaluates a number of episodes, and saves and restores its state in a
+checkpoint directory. :func:`execute` does everything else:
 
 - the evaluation protocol: ``eval_episodes`` episodes each time the step count crosses a multiple of
   ``eval_every`` (logged at that multiple), and once more at the last step if that is not one;
@@ -76,6 +77,7 @@ EPISODE_COLUMNS = [
     "positive_fraction",
 ]
 RUN_STATE = "run.json"  # this layer's bookkeeping in a checkpoint directory
+LEARNED_EVERY = 1000  # steps (frames for DrQ-v2) between two writes of the updates' diagnostics (Run.learned)
 
 
 def check_resumable(settings: dict, recorded: dict | None, checkpoint_step: int, where: Path) -> None:
@@ -236,6 +238,8 @@ class Run:
         }
         self._t0, self._cpu0 = time.perf_counter(), time.process_time()
         self._shown = 0
+        self._learned: dict[str, list[float]] = {}  # updates' diagnostics since they were last written
+        self._learned_at = 0
         self._logs: tuple[CsvLog, CsvLog] | None = None
         self._writer = None
         self._bar = None
@@ -249,6 +253,17 @@ class Run:
         self._logs[1].write(row)
         for name, value in self.method.scalars(row).items():
             self._writer.add_scalar(name, value, step)
+
+    def learned(self, values: dict[str, float], step: int) -> None:
+        """One update's learning diagnostics (losses, mean Q) at ``step``, for a backbone whose library
+        logs none of its own: averaged and written to TensorBoard as ``train/NAME`` every
+        ``LEARNED_EVERY`` steps (SB3 backbones have SB3's logger)."""
+        for name, value in values.items():
+            self._learned.setdefault(name, []).append(float(value))
+        if step // LEARNED_EVERY > self._learned_at // LEARNED_EVERY:
+            for name, seen in self._learned.items():
+                self._writer.add_scalar(f"train/{name}", float(np.mean(seen)), step)
+            self._learned, self._learned_at = {}, step
 
     def advanced(self, step: int) -> None:
         """The env steps up to ``step`` are stored: evaluate if a multiple of ``eval_every`` was
@@ -334,7 +349,7 @@ class Run:
             CsvLog(run_dir / "episodes.csv", episode_columns(self.unit)),
         )
         self._writer = SummaryWriter(str(run_dir / "tb" / "run_1"))
-        self._shown = self.backbone.step
+        self._shown = self._learned_at = self.backbone.step
         unit = self.unit
         self._bar = tqdm(total=config.steps, initial=self._shown, disable=config.quiet, unit=unit,
                          dynamic_ncols=True, desc=run_dir.name)  # fmt: skip
