@@ -178,3 +178,27 @@ def test_sample_mode_rekeys_the_calibration_episodes():
         assert buf.pattern_keys[p, env] == k
         checked += 1
     assert checked > 100
+
+
+def test_sb3_model_with_a_necsa_buffer_saves_and_loads(tmp_path):
+    """SB3's ``model.save`` pickles ``replay_buffer_kwargs``, the core included (it used to fail:
+    "cannot pickle '_thread.lock'"); the loaded model's buffer revises with the memory as saved."""
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+
+    env = gym.make("Pendulum-v1")
+    low = np.r_[env.observation_space.low, env.action_space.low]
+    high = np.r_[env.observation_space.high, env.action_space.high]
+    core = Necsa(low, high, grid=5, order=3, epsilon=1.0)
+    kw = dict(replay_buffer_class=NecsaReplayBuffer, replay_buffer_kwargs=dict(necsa=core), learning_starts=200,
+              batch_size=32, policy_kwargs=dict(net_arch=[16, 16]), seed=0)  # fmt: skip
+    model = TD3("MlpPolicy", env, **kw)
+    model.learn(400)
+    assert core.memory.n_episodes == 2 and len(core.memory) > 0
+    model.save(tmp_path / "model")
+    loaded = TD3.load(tmp_path / "model", env=gym.make("Pendulum-v1"))
+    copy = loaded.replay_buffer.necsa
+    assert copy is not core and copy.config == core.config
+    np.testing.assert_array_equal(copy.memory.state().keys, core.memory.state().keys)
+    loaded.learn(200, reset_num_timesteps=False)  # trains on, revising with the saved memory
+    assert copy.memory.n_episodes == 3 and core.memory.n_episodes == 2

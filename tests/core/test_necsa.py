@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zipfile
@@ -164,6 +165,30 @@ def test_save_load_round_trip(tmp_path, kw):
     x, r = random_episodes(1, seed=9)[0]
     np.testing.assert_array_equal(core.process_episode(x, r), loaded.process_episode(x, r))
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("kw", [{}, {"projection_dim": 2, "seed": 3}, {"backoff": True, "capacity": 40},
+                                {"projection_dim": "auto", "calibration_steps": 10_000}])  # fmt: skip
+def test_pickle_and_deepcopy_go_through_the_saved_format(tmp_path, kw):
+    """A core pickles (SB3's model.save pickles replay_buffer_kwargs; Ray and multiprocessing pickle
+    arguments) as the bytes of its saved file: the copy is what Necsa.load would give, and continues
+    identically; a damaged pickle fails as a damaged file does."""
+    import copy
+    import pickle
+
+    core = filled_core(**kw)
+    data = pickle.dumps(core)
+    loaded = Necsa.load(core.save(tmp_path / "core.npz"))
+    assert zipfile.is_zipfile(io.BytesIO(pickle.loads(data).__reduce__()[1][0]))  # a plain npz, as save writes
+    x, r = random_episodes(1, seed=9)[0]
+    expected = loaded.process_episode(x, r)
+    for other in (pickle.loads(data), copy.deepcopy(core)):
+        assert other is not core and other.config == core.config and other.calibrating == core.calibrating
+        np.testing.assert_array_equal(other.process_episode(x, r), expected)
+    np.testing.assert_array_equal(core.process_episode(x, r), expected)  # the original was not changed by copying
+    rebuild, (blob,) = core.__reduce__()
+    with pytest.raises(ValueError, match="pickled Necsa core.*not a readable NECSA file"):
+        rebuild(blob[: len(blob) // 2])  # cut bytes are refused as a cut file is
 
 
 def test_empty_core_round_trip(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import io
 import json
 import math
 import os
@@ -611,7 +612,20 @@ class Necsa:
     @_one_thread
     def save(self, path: str | os.PathLike) -> Path:
         """Write config and memory to one ``.npz`` file, atomically (temporary file, then rename)."""
-        path = Path(path)
+        return atomic_savez(Path(path), self._saved_arrays())
+
+    def __reduce__(self):
+        """Pickling (``copy.deepcopy``, multiprocessing, Ray, and Stable-Baselines3's ``model.save``,
+        which pickles ``replay_buffer_kwargs``) goes through the saved format: the pickle holds the
+        bytes :meth:`save` would write, and unpickling reads them as :meth:`load` does, checks
+        included (numpy without pickle)."""
+        with self._guard:
+            buffer = io.BytesIO()
+            np.savez(buffer, **self._saved_arrays())
+        return _unpickle, (buffer.getvalue(),)
+
+    def _saved_arrays(self) -> dict[str, np.ndarray]:
+        """What :meth:`save` writes: the arrays of the memory and projection, and ``meta`` (JSON)."""
         st = self.memory.state()
         meta = {
             "format": _FORMAT_NAME,
@@ -649,7 +663,7 @@ class Necsa:
                 [e[2] if e[2] is not None else np.zeros(e[1].shape[0]) for e in data]
             ) if data else np.zeros(0)  # fmt: skip
         arrays["meta"] = np.array(json.dumps(meta))
-        return atomic_savez(path, arrays)
+        return arrays
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Necsa:
@@ -657,7 +671,12 @@ class Necsa:
 
         Raises ``ValueError`` for a file of another format version, a truncated or corrupt file.
         """
-        meta, arrays = _read(Path(path))
+        return cls._load(Path(path))
+
+    @classmethod
+    def _load(cls, path: Path, source: io.BytesIO | None = None) -> Necsa:
+        """:meth:`load` of ``path``, or of ``source`` (the bytes of a saved core) named ``path``."""
+        meta, arrays = _read(path, source)
         auto = meta["config"].get("projection_dim") == "auto"
         try:
             core = cls.from_config_dict(meta["config"], projection=None if auto else arrays.get("projection"))
@@ -751,9 +770,15 @@ class Necsa:
         )
 
 
-def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
+def _unpickle(data: bytes) -> Necsa:
+    """A core from the bytes of its saved file (:meth:`Necsa.__reduce__`)."""
+    return Necsa._load(Path("<pickled Necsa core>"), io.BytesIO(data))
+
+
+def _read(path: Path, source: io.BytesIO | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+    """A saved core's metadata and arrays, from ``path`` or from ``source`` (then ``path`` only names it)."""
     try:
-        with np.load(path, allow_pickle=False) as f:
+        with np.load(path if source is None else source, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
     except FileNotFoundError:
         raise
