@@ -49,3 +49,16 @@ def test_sb3_td3_example_revises_saves_and_reloads(tmp_path):
     assert (stored != raw).any() and np.isfinite(out["evaluation"])
     saved = Necsa.load(tmp_path / "necsa_memory.npz")
     assert saved.memory.n_episodes == 6 and (tmp_path / "policy.zip").exists()
+
+
+def test_tianshou_dqn_example_revises_the_collectors_buffer():
+    pytest.importorskip("tianshou")
+    tianshou_dqn = example("tianshou_dqn")
+    out = tianshou_dqn.run(steps=2000, seed=0, quiet=True)
+    records, buffer, core = out["records"], out["buffer"], out["core"]
+    assert len(records) == len(out["returns"]) == core.memory.n_episodes > 20
+    edges = np.cumsum([0] + [rec.length for rec in records])
+    for rec, a, b in zip(records, edges[:-1], edges[1:], strict=True):  # each episode's slots, in order
+        assert buffer.rew[a:b].sum() == pytest.approx(rec.revised_return, abs=1e-6)
+        assert buffer.raw_rew[a:b].sum() == pytest.approx(rec.raw_return) == rec.length  # CartPole: 1 a step
+    assert any(rec.revised_return != rec.raw_return for rec in records) and np.isfinite(out["evaluation"])
