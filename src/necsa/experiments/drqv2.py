@@ -342,8 +342,8 @@ class DrQv2Backbone:
         with torch.no_grad():
             for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
                 tp.data.lerp_(p.data, c.tau)
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q_values": q1.mean().item(),
-                "target_q": target.mean().item()}  # fmt: skip
+        values = torch.stack([critic_loss, actor_loss, q1.mean(), target.mean()]).detach().tolist()  # one GPU sync
+        return dict(zip(("critic_loss", "actor_loss", "q_values", "target_q"), values, strict=True))
 
     @torch.no_grad()
     def features(self, stacks: np.ndarray, batch: int = 256) -> np.ndarray:
