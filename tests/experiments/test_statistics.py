@@ -21,8 +21,10 @@ def scores(seed: int, shift: float = 0.0) -> np.ndarray:
 
 def test_a_methods_intervals_do_not_depend_on_the_other_methods():
     td3, necsa, other = scores(0), scores(1, 0.1), scores(2, -0.2)
-    alone = aggregates({"TD3": td3, "NECSA-TD3": necsa}, reps=300)
-    more = aggregates({"DDPG": other, "TD3": td3, "NECSA-TD3": necsa, "NECSA-TD3 prior=1": other}, reps=300)
+    compare = {"NECSA-TD3": "TD3", "NECSA-TD3 prior=1": "TD3"}
+    alone = aggregates({"TD3": td3, "NECSA-TD3": necsa}, reps=300, compare=compare)
+    more = {"DDPG": other, "TD3": td3, "NECSA-TD3": necsa, "NECSA-TD3 prior=1": other}
+    more = aggregates(more, reps=300, compare=compare)
     for m in ("TD3", "NECSA-TD3"):
         assert more[m] == alone[m]
     pair = "NECSA-TD3 > TD3"
@@ -30,9 +32,33 @@ def test_a_methods_intervals_do_not_depend_on_the_other_methods():
     assert "NECSA-TD3 prior=1 > TD3" in more["probability_of_improvement"]
 
 
+def test_comparisons_come_from_the_runs_configs_not_their_labels():
+    """Each method is compared with its own plain backbone where the report has it (whatever its label
+    says), a baseline with settings of its own is no one's reference, and ``against`` compares all with one."""
+    from necsa.experiments.report.runs import comparison_title, comparisons
+
+    def run(method: str, algo: str, label: str) -> Run:
+        config = {"env": "Hopper-v5", "seed": 0, "method": method, "algo": algo}
+        return Run(Path(label), config, np.arange(1, 4) * 1000, np.zeros(3), 0.0, True, label)
+
+    runs = [run("necsa", "td3", "my variant"), run("emac", "td3", "EMAC-TD3 (port)"), run("none", "td3", "TD3"),
+            run("emac", "ddpg", "EMAC-DDPG"), run("none", "ddpg", "DDPG (learning_rate=0.001)")]  # fmt: skip
+    assert comparisons(runs) == {"my variant": "TD3", "EMAC-TD3 (port)": "TD3"}
+    assert comparison_title(runs) == "P(METHOD-X > X)"
+    assert comparison_title(runs[:1] + runs[2:3]) == "P(NECSA-X > X)"
+    assert comparisons(runs, against="EMAC-DDPG") == {r.label: "EMAC-DDPG" for r in runs if r.label != "EMAC-DDPG"}
+    assert comparison_title(runs, "EMAC-DDPG") == "P(X > EMAC-DDPG)"
+    with pytest.raises(ValueError, match="--against 'GEM-TD3' is not a method of this report: give one of DDPG"):
+        comparisons(runs, against="GEM-TD3")
+    s = {r.label: scores(i) for i, r in enumerate(runs)}
+    assert list(aggregates(s, reps=50, compare=comparisons(runs))["probability_of_improvement"]) == [
+        "my variant > TD3", "EMAC-TD3 (port) > TD3"]  # fmt: skip
+    assert "probability_of_improvement" not in aggregates(s, reps=50)  # no comparisons asked: none given
+
+
 def test_aggregates_are_reproducible_and_bracket_the_point_estimate():
-    s = {"TD3": scores(0), "NECSA-TD3": scores(1, 0.1)}
-    a, b = aggregates(s, reps=300), aggregates(s, reps=300)
+    s, compare = {"TD3": scores(0), "NECSA-TD3": scores(1, 0.1)}, {"NECSA-TD3": "TD3"}
+    a, b = aggregates(s, reps=300, compare=compare), aggregates(s, reps=300, compare=compare)
     assert a == b
     assert aggregates(s, reps=300, seed=1)["TD3"]["iqm_ci"] != a["TD3"]["iqm_ci"]  # the seed is used
     for m in s:
@@ -127,7 +153,7 @@ def test_one_run_per_task_shows_no_spread_and_no_interval():
     assert pm({"n": 1, "mean": 862.4, "std": 0.0}) == "862.4"
     assert pm({"n": 3, "mean": 862.4, "std": 10.0}) == "862.4 +- 10.0"
     s = {"TD3": scores(0), "GEM-TD3": scores(1)[:1]}
-    agg = aggregates(s, reps=100, against="TD3")
+    agg = aggregates(s, reps=100, compare={"GEM-TD3": "TD3"})
     assert agg["probability_of_improvement"]["GEM-TD3 > TD3"]["runs_per_task"] == 1
     md = aggregates_markdown(agg, s, "final return", ["A", "B"])
     gem = next(line for line in md.splitlines() if line.startswith("| GEM-TD3 |"))
@@ -169,6 +195,7 @@ def test_a_method_on_fewer_tasks_gets_the_common_aggregate_and_the_others_keep_t
 
 def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_path):
     from necsa.experiments.report import _aggregate_block, _aggregates_markdown
+    from necsa.experiments.report.runs import comparisons
     from necsa.experiments.report.statistics import wider_task_sets
 
     runs = [_run(env, s, necsa, [100.0 * s + 50.0 * necsa] * 3, 0.0)
@@ -177,7 +204,7 @@ def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_pa
     for r in arm:
         r.label = "NECSA-TD3 (order=1)"
     (tasks,) = wider_task_sets(runs + arm)
-    block, figures = _aggregate_block(runs + arm, "anchors", 100, "TD3", tmp_path, tasks)
+    block, figures = _aggregate_block(runs + arm, "anchors", 100, comparisons(runs + arm), "", tmp_path, tasks)
     assert [p.name for p in figures] == ["aggregates_Hopper-v5_Walker2d-v5.png",
                                          "aggregates_mean_over_curve_Hopper-v5_Walker2d-v5.png",
                                          "iqm_over_steps_Hopper-v5_Walker2d-v5.png"]  # fmt: skip
@@ -188,7 +215,8 @@ def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_pa
     assert "## Aggregates over Hopper-v5, Walker2d-v5 (normalised final return, anchors)" in md
     assert "NECSA-TD3 (order=1)" not in md
     # against a method that lacks one of the tasks: no probabilities there, rather than other pairs
-    block, _ = _aggregate_block(runs + arm, "anchors", 100, "NECSA-TD3 (order=1)", tmp_path, tasks)
+    against = comparisons(runs + arm, "NECSA-TD3 (order=1)")
+    block, _ = _aggregate_block(runs + arm, "anchors", 100, against, "", tmp_path, tasks)
     assert "probability_of_improvement" not in block["final"] and "TD3" in block["final"]
 
 

@@ -23,6 +23,8 @@ from necsa.experiments.report.plots import (
 from necsa.experiments.report.runs import (
     DIAGNOSTICS,
     Run,
+    comparison_title,
+    comparisons,
     episode_diagnostics,
     file_name,
     load_runs,
@@ -77,26 +79,31 @@ def _describe_roots(roots: Sequence[str | os.PathLike]) -> str:
 
 
 def _aggregate_block(
-    runs: list[Run], normalize: str, reps: int, against: str | None, out: Path, tasks: list[str] | None = None
+    runs: list[Run],
+    normalize: str,
+    reps: int,
+    compare: dict[str, str],
+    compare_title: str,
+    out: Path,
+    tasks: list[str] | None = None,
 ) -> tuple[dict[str, Any], list[Path]]:
     """The aggregates of the final return and of the mean over the curve, on the tasks every method has
-    (or on ``tasks``, for the methods that have all of them), and their figures."""
+    (or on ``tasks``, for the methods that have all of them), and their figures. A pair of ``compare``
+    whose reference lacks these tasks gets no probability (rather than another reference)."""
     block: dict[str, Any] = {}
     figures: list[Path] = []
     suffix = "" if tasks is None else "_" + "_".join(map(file_name, tasks))
     for key, score, what in (("final", "final", "final return"), ("mean_over_curve", "auc", "mean over the curve")):
         sc, block["tasks"], block["refs"] = normalized_scores(runs, normalize, score=score, tasks=tasks)
-        if tasks is not None and against is not None and against not in sc:  # it lacks one of these tasks:
-            agg = aggregates(sc, reps=reps) if sc else {}  # no probabilities, rather than other pairs
-            agg.pop("probability_of_improvement", None)
-        else:
-            agg = aggregates(sc, reps=reps, against=against) if sc else {}
+        agg = aggregates(sc, reps=reps, compare=compare) if sc else {}
         block[key], block[f"{key}_scores"] = agg, sc
         if sc:
             name = ("aggregates" if key == "final" else "aggregates_mean_over_curve") + suffix
             what += "" if tasks is None else f", {len(tasks)} tasks"
             profile = key == "final" and tasks is None
-            figures += plot_aggregates(sc, agg, out, reps=reps, what=what, name=name, profile=profile)
+            figures += plot_aggregates(
+                sc, agg, out, compare, compare_title, reps=reps, what=what, name=name, profile=profile
+            )
     curves = normalized_curves(runs, block["tasks"], block["refs"])
     block["iqm_over_steps"] = iqm_over_steps(curves, reps=reps) if curves else {}
     if block["iqm_over_steps"]:
@@ -129,6 +136,7 @@ def write_report(
     each method on a backbone against the plain backbone). ``on_skip(directory, why)`` hears of each
     run directory the report does not read (see :func:`load_runs`)."""
     runs = load_runs(root, include_unfinished=include_unfinished, on_skip=on_skip)
+    compare = comparisons(runs, against)  # a bad --against fails before anything is written
     if not isinstance(root, str | os.PathLike):
         root = _describe_roots(root)
     out = Path(out)
@@ -136,11 +144,12 @@ def write_report(
     at = list(at)
     cells = summarize(runs, at)
     figures = plot_curves(runs, out, reps=reps)
-    main, more = _aggregate_block(runs, normalize, reps, against, out)
+    title = comparison_title(runs, against)
+    main, more = _aggregate_block(runs, normalize, reps, compare, title, out)
     figures += more
     wider = []  # a method with fewer tasks narrows the common set for every method: wider sets get their own
     for tasks in wider_task_sets(runs, normalize):
-        block, more = _aggregate_block(runs, normalize, reps, against, out, tasks)
+        block, more = _aggregate_block(runs, normalize, reps, compare, title, out, tasks)
         wider.append(block)
         figures += more
     diag = diagnostics_table(runs)

@@ -84,6 +84,8 @@ def plot_aggregates(
     scores: dict[str, np.ndarray],
     agg: dict,
     out: Path,
+    compare: dict[str, str],
+    compare_title: str = "P(X > Y)",
     reps: int = 2000,
     what: str = "final return",
     name: str = "aggregates",
@@ -92,7 +94,9 @@ def plot_aggregates(
     """Interval estimates of IQM, mean and the probabilities of improvement in ``{name}.png``; with ``profile`` the
     performance profile with its bands in ``performance_profile.png``.
 
-    ``what`` names the normalised score in the titles (the final return, the mean over the curve).
+    ``compare`` is what :func:`~necsa.experiments.report.statistics.aggregates` was given: which method
+    each probability compares with which, and ``compare_title`` heads that panel. ``what`` names the
+    normalised score in the titles (the final return, the mean over the curve).
     """
     from rliable import library as rly
     from rliable import plot_utils
@@ -106,7 +110,7 @@ def plot_aggregates(
     for ax, panel in zip(axes, panels, strict=True):
         for i, m in enumerate(methods):
             if panel == "p":
-                v = next((pairs[k] for k in pairs if k.startswith(m + " > ")), None)
+                v = pairs.get(f"{m} > {compare.get(m)}")
                 if v is None:
                     continue
                 (lo, hi), point = v["ci"], v["p"]
@@ -118,12 +122,7 @@ def plot_aggregates(
         if panel == "p":
             ax.axvline(0.5, color="grey", linestyle="--", linewidth=1)
             ax.set_xlim(0.0, 1.0)
-            against = {k.split(" > ")[1] for k in pairs}
-            own = all(k.split(" > ")[0].split(" ")[0].endswith("-" + k.split(" > ")[1]) for k in pairs)
-            title = "P(NECSA-X > X)" if own and all(k.startswith("NECSA-") for k in pairs) else "P(METHOD-X > X)"
-            if not own and len(against) == 1:
-                title = f"P(X > {next(iter(against))})"
-            ax.set_title(f"{title}\n(95% CI)", fontsize=10)
+            ax.set_title(f"{compare_title}\n(95% CI)", fontsize=10)
         else:
             ax.set_title(f"{panel.upper()} of the normalised\n{what} (95% CI)", fontsize=10)
         ax.grid(axis="x", alpha=0.3)

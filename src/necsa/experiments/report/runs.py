@@ -35,6 +35,8 @@ __all__ = [
     "kind_of",
     "method_labels",
     "by_method",
+    "comparison_title",
+    "comparisons",
     "check_distinct",
     "run_identity",
     "file_name",
@@ -344,6 +346,39 @@ def method_labels(runs: list[Run]) -> None:
                 if not at_default[k] or json.dumps(r.config.get(k)) != d.get(k)
             ]
             r.label = f"{kind} ({', '.join(diff)})" if diff else kind
+
+
+def comparisons(runs: list[Run], against: str | None = None) -> dict[str, str]:
+    """Which method each method is compared with (its label -> the other's), from the runs' configs.
+
+    By default each method on a backbone is compared with that backbone alone, where the runs hold it
+    (``NECSA-TD3 (order=1)`` and ``EMAC-TD3 (port)`` with ``TD3``, ``EMAC-DDPG`` with ``DDPG``; a
+    baseline with settings of its own, ``TD3 (learning_rate=0.001)``, is no one's reference). With
+    ``against`` (a label, ``TD3``) every other method is compared with it. Labels are set first
+    (:func:`method_labels`).
+    """
+    labels = {r.label: r.config for r in runs}  # the kind is in every label: one config stands for all
+    if against is not None:
+        if against not in labels:
+            names = ", ".join(sorted(labels))
+            raise ValueError(f"--against {against!r} is not a method of this report: give one of {names}")
+        return {m: against for m in labels if m != against}
+    out = {}
+    for m, config in labels.items():
+        if config["method"] != "none":
+            plain = registry.display_name("none", str(config["algo"]))
+            if plain in labels:
+                out[m] = plain
+    return out
+
+
+def comparison_title(runs: list[Run], against: str | None = None) -> str:
+    """How the probabilities of :func:`comparisons` read as a title: ``P(X > TD3)`` against one
+    method, else ``P(NECSA-X > X)`` (or ``P(METHOD-X > X)`` where other methods are compared too)."""
+    if against is not None:
+        return f"P(X > {against})"
+    methods = {r.config["method"] for r in runs} - {"none"}
+    return "P(NECSA-X > X)" if methods == {"necsa"} else "P(METHOD-X > X)"
 
 
 def by_method(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:

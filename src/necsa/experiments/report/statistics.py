@@ -23,14 +23,13 @@ import math
 import warnings
 import zlib
 from collections import defaultdict
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from necsa.experiments import registry
 from necsa.experiments.envs import is_atari
 from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, task_name
 
@@ -328,14 +327,15 @@ def _seed_for(seed: int, name: str) -> int:
 
 
 def aggregates(
-    scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0, against: str | None = None
+    scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0, compare: Mapping[str, str] | None = None
 ) -> dict[str, Any]:
     """IQM and mean with stratified-bootstrap 95% intervals, and probabilities of improvement (rliable).
 
-    The pairs are each method on a backbone against that backbone (``NECSA-TD3 > TD3``,
-    ``EMAC-DDPG > DDPG``), or with ``against`` (a label: ``TD3``) every other method against it.
-    Each method (and each pair) is resampled with its own random state (``seed`` and its name), so
-    the figures of a method are the same in every report that holds its runs.
+    ``compare`` maps a method to the method it is compared with (``{"NECSA-TD3": "TD3"}``; a report's
+    come from :func:`~necsa.experiments.report.runs.comparisons`): the probability of improvement
+    ``NECSA-TD3 > TD3`` is given for each pair whose two methods both have scores. Each method (and
+    each pair) is resampled with its own random state (``seed`` and its name), so the figures of a
+    method are the same in every report that holds its runs.
     """
     from rliable import library as rly
     from rliable import metrics
@@ -363,17 +363,8 @@ def aggregates(
         }
         for m in scores
     }
-    pairs = {}
-    if against is not None:
-        if against not in scores:
-            raise ValueError(f"--against {against!r} is not a method of this report: give one of {', '.join(scores)}")
-        pairs = {f"{m} > {against}": (scores[m], scores[against]) for m in scores if m != against}
-    prefixes = [e.display + "-" for e in registry.METHODS.values() if e.display]
-    for m in scores if against is None else ():
-        kind = m.split(" ")[0]
-        prefix = next((p for p in prefixes if kind.startswith(p)), None)
-        if prefix is not None and kind.removeprefix(prefix) in scores:
-            pairs[f"{m} > {kind.removeprefix(prefix)}"] = (scores[m], scores[kind.removeprefix(prefix)])
+    compare = compare or {}
+    pairs = {f"{m} > {compare[m]}": (scores[m], scores[compare[m]]) for m in scores if compare.get(m) in scores}
     if pairs:
         p, pci = estimates(pairs, metrics.probability_of_improvement)
         out["probability_of_improvement"] = {
