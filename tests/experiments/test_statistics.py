@@ -204,7 +204,7 @@ def test_report_writes_the_wider_aggregates_and_says_what_each_leaves_out(tmp_pa
     for r in arm:
         r.label = "NECSA-TD3 (order=1)"
     (tasks,) = wider_task_sets(runs + arm)
-    block, figures = _aggregate_block(runs + arm, "anchors", 100, comparisons(runs + arm), "", tmp_path, tasks)
+    block, figures = _aggregate_block(runs + arm, "anchors", 100, comparisons(runs + arm, "TD3"), "", tmp_path, tasks)
     assert [p.name for p in figures] == ["aggregates_Hopper-v5_Walker2d-v5.png",
                                          "aggregates_mean_over_curve_Hopper-v5_Walker2d-v5.png",
                                          "iqm_over_steps_Hopper-v5_Walker2d-v5.png"]  # fmt: skip
