@@ -85,7 +85,7 @@ def plot_aggregates(
     agg: dict,
     out: Path,
     compare: dict[str, str],
-    compare_title: str = "P(X > Y)",
+    compare_title: str,
     reps: int = 2000,
     what: str = "final return",
     name: str = "aggregates",
