@@ -153,7 +153,7 @@ def write_atari_figures(runs_dir: Path, report_dir: Path, fifths: int = 5) -> No
         fig.savefig(report_dir / f"curves_reference_{game}.png", dpi=110)
         plt.close(fig)
 
-        necsa_runs = [r for (e, m), g in groups.items() if e == env and m.startswith("NECSA") for r in g]
+        necsa_runs = [r for r in runs if r.env == env and r.config["method"] == "necsa"]  # by config
         if not necsa_runs:
             continue
         fig, axes = plt.subplots(len(DIAGNOSTICS), 1, figsize=(7, 2.0 * len(DIAGNOSTICS)), sharex=True)
