@@ -14,6 +14,7 @@ from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments.config import ALGOS, DEVICES, MEASURES, METHOD_NAMES, MODES, REVISIONS
 from necsa.experiments.methods.gem import PAIRINGS
 from necsa.experiments.presets import DRQV2_SCHEDULES
+from necsa.logs import show_messages
 
 
 def _demo_episode(rng: np.random.Generator, length: int, skill: float) -> tuple[np.ndarray, np.ndarray]:
@@ -377,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    show_messages()
     try:
         return args.func(args)
     except (ValueError, OSError) as e:  # bad input, a missing or unreadable file: one line, no traceback

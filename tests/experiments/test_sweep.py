@@ -183,7 +183,13 @@ def test_killed_sweep_resumes(tmp_path):
     for c in configs:
         steps = [int(r["step"]) for r in csv.DictReader(open(os.path.join(c.out, "eval.csv")))]
         assert steps == [300, 600, 900, 1200, 1500]  # no duplicated or missing evaluation rows
-    assert any(json.loads(open(os.path.join(c.out, "summary.json")).read())["resumed_at"] for c in configs)
+
+    resumed = [(c, json.loads((c.run_dir / "summary.json").read_text())["resumed_at"]) for c in configs]
+    assert any(at for _, at in resumed)
+    for c, at in resumed:  # the library's message, shown by the run's worker process in its log
+        if at:
+            log = (c.run_dir / "log.txt").read_text()
+            assert f"necsa: {c.run_dir}: resuming from its checkpoint at step {at[0]}\n" in log, log
 
 
 def test_ray_sweep(tmp_path):

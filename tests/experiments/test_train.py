@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -202,6 +203,65 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
     assert main(["train", "--resume", str(killed)]) == 2  # finished: nothing to resume
 
 
+class _CountingBackbone:
+    """A backbone without a learner, for the run's own bookkeeping: each 10 steps are one update,
+    whose loss it reports to :meth:`Run.learned`; ``stop_at`` raises there, past a checkpoint, after
+    the run has written events beyond it (the checkpoint holds the step, the run holds the rest)."""
+
+    unit = "step"
+    stop_at: int | None = None
+
+    def __init__(self, config, method, run_dir):
+        self.config, self.step = config, 0
+
+    def train(self, run):
+        while self.step < self.config.steps:
+            self.step += 10
+            run.learned({"loss": float(self.step % 170)}, self.step)
+            if self.step == self.stop_at:
+                raise KeyboardInterrupt
+            run.advanced(self.step)
+
+    def evaluate(self, episodes):
+        return [float(self.step % 300)] * episodes
+
+    def save(self, directory):
+        (directory / "state.json").write_text(json.dumps({"step": self.step}))
+
+    def restore(self, directory):
+        self.step = json.loads((directory / "state.json").read_text())["step"]
+
+    def save_policy(self, path):
+        path.write_text("{}")
+
+
+def test_a_resumed_run_writes_the_tensorboard_scalars_of_one_that_ran_through(tmp_path, monkeypatch):
+    """The events a stopped process wrote after its checkpoint are purged on resume, and the updates'
+    diagnostics averaged since their last write are checkpointed: the resumed run's ``train/*``
+    averages cover the same updates as the uninterrupted run's (checkpoints at 700 and 1400, stopped
+    at 1650, the average written at 2000 covers 1010-2000 either way)."""
+    from necsa.experiments.methods.base import Method
+    from necsa.experiments.run import execute
+
+    def config(name):
+        return TrainConfig(env="Pendulum-v1", method="none", steps=3000, eval_every=250, eval_episodes=1,
+                           checkpoint_every=700, quiet=True, out=str(tmp_path / name))  # fmt: skip
+
+    whole = execute(config("whole"), _CountingBackbone, Method(config("whole")), resume=False)
+    monkeypatch.setattr(_CountingBackbone, "stop_at", 1650)
+    with pytest.raises(KeyboardInterrupt):
+        execute(config("killed"), _CountingBackbone, Method(config("killed")), resume=False)
+    assert tb_scalars(tmp_path / "killed" / "tb" / "run_1")["eval/mean_return"].size == 1650 // 250  # past 1400
+    monkeypatch.setattr(_CountingBackbone, "stop_at", None)
+    killed = execute(config("killed"), _CountingBackbone, Method(config("killed")), resume=True)
+    assert json.loads((killed / "summary.json").read_text())["resumed_at"] == [1400]
+    a, b = tb_scalars(killed / "tb" / "run_1"), tb_scalars(whole / "tb" / "run_1")
+    assert a.keys() == b.keys() == {"eval/mean_return", "train/loss"}
+    for tag in b:
+        assert np.array_equal(a[tag], b[tag]), tag
+    assert b["train/loss"].size == 3
+
+
 def test_resume_refuses_new_settings(tmp_path, capsys):
     run = train(TrainConfig(**dict(SMALL, steps=100, learning_starts=50, eval_every=50), out=str(tmp_path / "r")))
     (run / "summary.json").unlink()
@@ -234,13 +294,14 @@ def test_q_measure_run_scores_patterns_by_the_critic(tmp_path):
 
 
 @pytest.mark.parametrize("revision", ["episode", "sample"])
-def test_auto_abstraction_checkpointed_while_calibrating_resumes_identically(tmp_path, revision, capsys):
+def test_auto_abstraction_checkpointed_while_calibrating_resumes_identically(tmp_path, revision, caplog):
     """projection_dim auto (SPEC 12): killed after a checkpoint taken during the calibration, resumed:
     the same logs, the same policy and memory; config.json and the log say what was chosen and why."""
     settings = dict(SMALL, steps=1600, checkpoint_every=500, projection_dim="auto", calibration_steps=700,
                     revision=revision)  # fmt: skip
+    caplog.set_level(logging.INFO, logger="necsa")
     whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
-    assert "auto abstraction: " in capsys.readouterr().out
+    assert [r.levelname for r in caplog.records if "auto abstraction: " in r.getMessage()] == ["INFO"]
     cal = json.loads((whole / "config.json").read_text())["calibration"]
     assert cal["steps"] >= 700 and cal["chosen_dim"] in (None, 4, 3, 2) and len(cal["candidates"]) >= 2
     killed = tmp_path / "killed"

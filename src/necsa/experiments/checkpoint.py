@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import random
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -45,6 +45,8 @@ __all__ = [
     "torch_rng_state",
     "write_checkpoint_dir",
 ]
+
+log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python caller configures logging
 
 CHECKPOINT_VERSION = 1
 
@@ -251,7 +253,7 @@ def check_checkpoint(path: Path) -> str | None:
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     """The newest checkpoint of a run directory that passes :func:`check_checkpoint`, or None if there is none.
 
-    A newer checkpoint that fails its check is named on stderr, and the one before is used. If
+    A newer checkpoint that fails its check is named in a warning (logger ``necsa``), and the one before is used. If
     checkpoints exist but none passes, that is an error (resuming from step 0 would hide it).
     """
     root = Path(run_dir) / "checkpoints"
@@ -263,7 +265,7 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
         why = check_checkpoint(p)
         if why is None:
             for bad, reason in failed:
-                print(f"necsa: checkpoint {bad} failed its check ({reason}): resuming from {p.name}", file=sys.stderr)
+                log.warning("checkpoint %s failed its check (%s): resuming from %s", bad, reason, p.name)
             return p
         failed.append((p.name, why))
     if failed:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import platform
 import shutil
 import time
@@ -61,6 +62,8 @@ __all__ = [
     "execute",
     "truncate_csv",
 ]
+
+log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python caller configures logging
 
 EVAL_EPSILON = 0.005  # Atari evaluation: epsilon-greedy, as the authors' eps_test
 EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
@@ -298,12 +301,15 @@ class Run:
         extra["config"] = dataclasses.asdict(self.config)  # what --resume checks config.json against
         extra["eval_rows"] = count_rows(self.run_dir / "eval.csv")
         extra["episode_rows"] = count_rows(self.run_dir / "episodes.csv")
+        extra["learned"] = {"at": self._learned_at, "values": self._learned}  # so a resumed run averages the same
         return extra
 
     def checkpoint(self, step: int) -> Path | None:
         extra = self.checkpoint_due(step)
         if extra is None:
             return None
+
+        self._writer.flush()  # the TensorBoard events up to the checkpoint are on disk before it is
 
         def write(tmp: Path) -> None:
             self.backbone.save(tmp)
@@ -318,8 +324,9 @@ class Run:
 
         run_dir, config = self.run_dir, self.config
         checkpoint = latest_checkpoint(run_dir) if resume else None
+        learned = None
         if resume and checkpoint is None:
-            print(f"{run_dir} has no checkpoint yet: starting it again from step 0", flush=True)
+            log.warning("%s has no checkpoint yet: starting it again from step 0", run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         if checkpoint is None:
             record = dataclasses.asdict(config)
@@ -335,8 +342,10 @@ class Run:
             else:  # written before run.json existed: the bookkeeping is in the backbone's state.json
                 extra = json.loads((checkpoint / "state.json").read_text())["run"]
             recorded = extra.pop("config", None)
+            learned = extra.pop("learned", None)  # None in a checkpoint written before it was kept
             check_resumable(dataclasses.asdict(config), recorded, int(extra["checkpoint_step"]), checkpoint)
             self.backbone.restore(checkpoint)
+            log.info("%s: resuming from its checkpoint at %s %d", run_dir, self.unit, self.backbone.step)
             self.state.update(extra)
             if "cpu_seconds" not in extra:  # a checkpoint written before the CPU time was kept
                 self.state["cpu_seconds"] = None
@@ -348,8 +357,12 @@ class Run:
             CsvLog(run_dir / "eval.csv", eval_columns(self.unit)),
             CsvLog(run_dir / "episodes.csv", episode_columns(self.unit)),
         )
-        self._writer = SummaryWriter(str(run_dir / "tb" / "run_1"))
+        # a resumed run's events replace those the stopped process wrote after its checkpoint
+        purge = None if checkpoint is None else self.backbone.step
+        self._writer = SummaryWriter(str(run_dir / "tb" / "run_1"), purge_step=purge)
         self._shown = self._learned_at = self.backbone.step
+        if learned is not None:
+            self._learned, self._learned_at = learned["values"], learned["at"]
         unit = self.unit
         self._bar = tqdm(total=config.steps, initial=self._shown, disable=config.quiet, unit=unit,
                          dynamic_ncols=True, desc=run_dir.name)  # fmt: skip

@@ -469,6 +469,9 @@ def _run_local(todo, workers, status, bar, show) -> None:
 
 
 def _ray_task(config_json: str) -> str:
+    from necsa.logs import show_messages
+
+    show_messages()  # into the Ray worker's log
     config = _config_from_json(config_json)
     import torch
 
@@ -503,6 +506,9 @@ def _run_ray(todo, workers, address, status, bar, show) -> None:
 
 def _worker_main(argv: list[str]) -> int:
     """``python -m necsa.experiments.sweep RUN_JSON``: one run of a local sweep."""
+    from necsa.logs import show_messages
+
+    show_messages()  # into the run's log.txt, as under necsa train
     status = run_one(_config_from_json(argv[0]))
     return {"finished": 0, "skipped": 0, "busy": 3}.get(status, 1)
 

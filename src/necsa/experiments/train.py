@@ -15,6 +15,7 @@ a run that was never stopped (the training itself continues bit for bit on the s
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 from pathlib import Path
 
@@ -44,6 +45,8 @@ __all__ = [
     "train",
     "train_locked",
 ]
+
+log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python caller configures logging
 
 
 def is_finished(run_dir: str | os.PathLike) -> bool:
@@ -98,7 +101,7 @@ def train_locked(config: TrainConfig) -> Path:
     """:func:`train` for a caller that holds the run directory's lock (a sweep's run)."""
     config = config.resolved()
     if _holds_same_run(config):
-        print(f"{config.run_dir} holds this run, unfinished: continuing it", flush=True)
+        log.warning("%s holds this run, unfinished: continuing it", config.run_dir)
         return resume_locked(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
     return _run(config, resume=False)
 

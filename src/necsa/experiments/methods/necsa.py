@@ -13,6 +13,7 @@ the end, with the visit histogram in ``summary.json``.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -29,6 +30,8 @@ if TYPE_CHECKING:
     from necsa.adapters.record import EpisodeRecord
 
 __all__ = ["NecsaMethod", "build_core"]
+
+log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python caller configures logging
 
 
 class NecsaMethod(Method):
@@ -113,7 +116,7 @@ class NecsaMethod(Method):
         record = json.loads(path.read_text())
         record["calibration"] = core.calibration.to_dict()
         atomic_write(path, json.dumps(record, indent=2))
-        print(f"{run_dir.name}: auto abstraction: {core.calibration.reason}", flush=True)
+        log.info("%s: auto abstraction: %s", run_dir.name, core.calibration.reason)
         state["calibration_recorded"] = True
 
     def save(self, directory: Path) -> None:
