@@ -131,3 +131,24 @@ def test_drqv2_settings_are_checked_before_training(tmp_path, capsys):
     assert "--algo drqv2 is for DMControl" in capsys.readouterr().err
     assert main(["train", "--env", TASK, "--algo", "drqv2", "--revision", "sample", "--quiet", "--out", out]) == 2
     assert "--revision sample" in capsys.readouterr().err
+    # a first update with no complete 3-step transition stored was a RuntimeError traceback at frame 2
+    assert main(["train", "--env", TASK, "--algo", "drqv2", "--learning-starts", "0", "--quiet", "--out", out]) == 2
+    assert "--learning-starts 0 is too few frames for DrQ-v2's first update" in capsys.readouterr().err
+    assert main(["train", "--env", TASK, "--algo", "drqv2", "--train-freq", "3", "--quiet", "--out", out]) == 2
+    assert "--train-freq must be a multiple of 2, got 3" in capsys.readouterr().err
+
+
+def test_random_shift_keeps_the_shape_and_moves_within_the_pad():
+    """DrQ's augmentation: each image shifted by up to 4 pixels, edges replicated; a non-square image is an error."""
+    import torch
+
+    from necsa.experiments.drqv2 import random_shift
+
+    torch.manual_seed(0)
+    x = torch.arange(2 * 3 * 12 * 12, dtype=torch.float32).reshape(2, 3, 12, 12)
+    y = random_shift(x)
+    assert y.shape == x.shape
+    # an integer shift of the replicate-padded image: every output pixel is an input pixel
+    assert torch.isin(torch.round(y), x).all()
+    with pytest.raises(ValueError, match="square images, got 12x10"):
+        random_shift(x[..., :10])

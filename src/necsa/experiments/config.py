@@ -238,11 +238,32 @@ class TrainConfig:
             raise ValueError(
                 f"--projection-rule must be one of {', '.join(PROJECTION_RULES)}, got {self.projection_rule!r}"
             )
+        if self.algo == "drqv2":
+            self._check_drqv2_frames()
         if self.schedule is not None:
             if self.algo != "drqv2":
                 raise ValueError(f"--schedule is DrQ-v2's exploration schedule: it does not apply to {self.algo}")
             drqv2_settings(self.env, self.schedule)  # an unknown schedule fails here
         get_preset(self.env, self.preset)  # unknown preset names fail here
+
+    def _check_drqv2_frames(self) -> None:
+        """DrQ-v2 counts frames, ``ACTION_REPEAT`` per agent step, and its first update samples
+        ``n_steps``-step transitions: the random start steps must hold one."""
+        from necsa.experiments.dmc import ACTION_REPEAT
+
+        for name in ("train_freq", "learning_starts"):
+            v = getattr(self, name)
+            if v is not None and v % ACTION_REPEAT:
+                raise ValueError(
+                    f"DrQ-v2 counts frames in steps of {ACTION_REPEAT}: --{name.replace('_', '-')} must be a "
+                    f"multiple of {ACTION_REPEAT}, got {v}"
+                )
+        n, start = self.n_steps, self.learning_starts
+        if n is not None and start is not None and start < ACTION_REPEAT * n:
+            raise ValueError(
+                f"--learning-starts {start} is too few frames for DrQ-v2's first update, which samples {n}-step "
+                f"transitions: give at least {ACTION_REPEAT * n} ({n} agent steps of {ACTION_REPEAT} frames)"
+            )
 
     def _check_types(self) -> None:
         """Every setting has its declared type (a TOML file or a caller can give anything), and numbers are finite."""

@@ -130,7 +130,8 @@ class Critic(nn.Module):
 def random_shift(x: torch.Tensor, pad: int = SHIFT_PAD) -> torch.Tensor:
     """DrQ's augmentation: pad by replication, then shift each image by up to ``pad`` pixels (bilinear)."""
     n, _, h, w = x.shape
-    assert h == w, "random_shift needs square images"
+    if h != w:
+        raise ValueError(f"random_shift needs square images, got {h}x{w}")
     x = F.pad(x, (pad,) * 4, "replicate")
     eps = 1.0 / (h + 2 * pad)
     arange = torch.linspace(-1.0 + eps, 1.0 - eps, h + 2 * pad, device=x.device, dtype=x.dtype)[:h]
@@ -230,7 +231,9 @@ class FrameReplayBuffer:
                 break
             s[bad] = rng.integers(0, self.size, int(bad.sum()))
         else:
-            raise RuntimeError("the replay buffer holds no complete n-step transition")
+            raise RuntimeError(  # TrainConfig checks --learning-starts against --n-steps: a bug if reached
+                "the replay buffer holds no complete n-step transition"
+            )
         cap = self.capacity
         steps = (s[:, None] + np.arange(n)) % cap
         reward = (self.reward[steps] * gamma ** np.arange(n, dtype=np.float32)).sum(axis=1)
@@ -267,9 +270,6 @@ class DrQv2Backbone:
     unit: ClassVar[str] = "frame"
 
     def __init__(self, config: TrainConfig, method: Method, run_dir: Path) -> None:
-        if config.train_freq % ACTION_REPEAT or config.learning_starts % ACTION_REPEAT:
-            raise ValueError(f"DrQ-v2 counts frames in steps of {ACTION_REPEAT}: --train-freq and --learning-starts "
-                             f"must be multiples of {ACTION_REPEAT}")  # fmt: skip
         self.config, self.method = config, method
         self.keep_features = method.step_features  # NECSA abstracts each step's features as the agent acts
         self.device = _device(config.device)
