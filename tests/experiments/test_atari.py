@@ -198,8 +198,10 @@ def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):
     assert json.loads((killed / "summary.json").read_text())["resumed_at"] == [1000]
     cfg = json.loads((killed / "config.json").read_text())
     assert (cfg["algo"], cfg["learning_rate"], cfg["n_steps"], cfg["train_freq"]) == ("rainbow", 6.25e-5, 3, 10)
-    (loss,) = tb_scalars(killed / "tb" / "run_1")["train/loss"]  # Tianshou's loss, averaged over 1600-2000
-    assert np.isfinite(loss) and loss > 0
+    # Tianshou's loss, written as a run that went through writes it (the running average is checkpointed):
+    # the first update's at 1600, then the average over the updates up to 2000
+    losses = tb_scalars(killed / "tb" / "run_1")["train/loss"]
+    assert losses.shape == (2,) and np.isfinite(losses).all() and (losses > 0).all()
 
 
 @pytest.mark.parametrize(
