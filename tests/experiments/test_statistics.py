@@ -160,7 +160,11 @@ def test_one_run_per_task_shows_no_spread_and_no_interval():
     td3 = next(line for line in md.splitlines() if line.startswith("| TD3 |"))
     assert gem.count("(1 run per task: no interval)") == 2 and "[" not in gem
     assert td3.count("[") == 2
-    assert "P(GEM-TD3 > TD3) = " in md and md.split("P(GEM-TD3 > TD3) = ")[1].splitlines()[0].endswith("no interval)")
+    p_line = md.split("P(GEM-TD3 > TD3) = ")[1].splitlines()[0]
+    assert p_line.endswith("(GEM-TD3 has 1 run per task: no interval)")  # TD3 has more: the line says which
+    one = {"TD3": scores(0)[:1], "GEM-TD3": scores(1)[:1]}
+    md = aggregates_markdown(aggregates(one, reps=100, compare={"GEM-TD3": "TD3"}), one, "final return", ["A", "B"])
+    assert md.split("P(GEM-TD3 > TD3) = ")[1].splitlines()[0].endswith(" (1 run per task: no interval)")
 
 
 def test_a_method_on_fewer_tasks_gets_the_common_aggregate_and_the_others_keep_their_wider_one():

@@ -364,12 +364,13 @@ def aggregates(
         for m in scores
     }
     compare = compare or {}
-    pairs = {f"{m} > {compare[m]}": (scores[m], scores[compare[m]]) for m in scores if compare.get(m) in scores}
+    named = {f"{m} > {compare[m]}": (m, compare[m]) for m in scores if compare.get(m) in scores}
+    pairs = {k: (scores[a], scores[b]) for k, (a, b) in named.items()}
     if pairs:
         p, pci = estimates(pairs, metrics.probability_of_improvement)
         out["probability_of_improvement"] = {
             k: {"p": float(np.ravel(p[k])[0]), "ci": np.ravel(pci[k]).astype(float).tolist(),
-                "runs_per_task": int(min(x.shape[0] for x in pairs[k]))}
+                "runs_per_task": int(min(x.shape[0] for x in pairs[k])), "methods": list(named[k])}
             for k in pairs
         }  # fmt: skip
     return out

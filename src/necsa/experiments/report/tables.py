@@ -23,9 +23,12 @@ def pm(s: dict[str, float], digits: int = 1) -> str:
     return f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
 
 
-def _interval(lo: float, hi: float, runs_per_task: int) -> str:
-    """``[lo, hi]``, or why there is none: a bootstrap over one run per task repeats that run."""
-    return f"[{lo:.3f}, {hi:.3f}]" if runs_per_task > 1 else "(1 run per task: no interval)"
+def _interval(lo: float, hi: float, runs_per_task: int, who: str = "") -> str:
+    """``[lo, hi]``, or why there is none: a bootstrap over one run per task repeats that run
+    (``who``: the method with one run, where a pair's other method has more)."""
+    if runs_per_task > 1:
+        return f"[{lo:.3f}, {hi:.3f}]"
+    return f"({who} has 1 run per task: no interval)" if who else "(1 run per task: no interval)"
 
 
 def aggregates_markdown(agg: dict, scores: dict[str, np.ndarray], what: str, tasks: list[str]) -> str:
@@ -42,7 +45,10 @@ def aggregates_markdown(agg: dict, scores: dict[str, np.ndarray], what: str, tas
             f"{a['mean']:.3f} {_interval(*a['mean_ci'], n)} |\n"
         )
     for k, v in agg.get("probability_of_improvement", {}).items():
-        md.append(f"\nP({k}) = {v['p']:.3f} {_interval(*v['ci'], v['runs_per_task'])}\n")
+        n = {m: agg[m]["runs_per_task"] for m in v["methods"]}
+        who = [m for m in v["methods"] if n[m] == 1]
+        alone = who[0] if len(who) == 1 else ""  # one of the two has more runs: say which has one
+        md.append(f"\nP({k}) = {v['p']:.3f} {_interval(*v['ci'], v['runs_per_task'], alone)}\n")
     return "".join(md)
 
 
