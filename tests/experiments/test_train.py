@@ -185,7 +185,15 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
         )
         manifest.write_text(json.dumps({"files": files}))
 
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(killed / "tb" / "sb3_1")) as w:  # as if the killed process wrote past its checkpoint
+        w.add_scalar("train/critic_loss", 1e9, 1900)
     assert main(["train", "--resume", str(killed), "--quiet"]) == 0
+    a, b = tb_scalars(killed / "tb" / "sb3_1"), tb_scalars(whole / "tb" / "sb3_1")  # SB3's own: purged on resume
+    assert a.keys() == b.keys() and "train/critic_loss" in b
+    for tag in sorted(set(b) - {"time/fps", "time/time_elapsed"}):  # the wall-clock ones differ
+        assert np.array_equal(a[tag], b[tag]), tag
     for name in ("eval.csv", "episodes.csv"):
         assert (killed / name).read_text() == (whole / name).read_text(), name
     assert same_policy(killed / "policy.pt", whole / "policy.pt")

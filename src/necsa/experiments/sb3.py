@@ -117,6 +117,24 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
     return model
 
 
+def _resumed_logger(tb_dir: Path, name: str, step: int):
+    """SB3's TensorBoard logger for a run resumed at ``step``: the folder SB3 itself would go on in
+    (``reset_num_timesteps=False``), its writer opened with ``purge_step`` past the checkpoint, so that
+    TensorBoard drops what the stopped process wrote after it (SB3 opens its writer without one). The
+    dump at ``step`` itself came before the checkpoint and stays."""
+    from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
+    from stable_baselines3.common.utils import get_latest_run_id
+    from torch.utils.tensorboard import SummaryWriter
+
+    class Purging(TensorBoardOutputFormat):
+        def __init__(self, folder: str) -> None:
+            self.writer = SummaryWriter(log_dir=folder, purge_step=step + 1)
+            self._is_closed = False
+
+    folder = tb_dir / f"{name}_{max(get_latest_run_id(str(tb_dir), name), 1)}"
+    return Logger(str(folder), [Purging(str(folder))])
+
+
 def _cuda() -> bool:
     import torch
 
@@ -210,6 +228,8 @@ class SB3Backbone:
                             state["open_return"][i], state["open_length"][i] = 0.0, 0
                 return True
 
+        if resumed:  # SB3 goes on in its tb/sb3_N: the events the stopped process wrote past the checkpoint go
+            self.model.set_logger(_resumed_logger(Path(self.model.tensorboard_log), "sb3", self.step))
         self.model.learn(
             total_timesteps=self.config.steps - self.step,
             callback=Hooks(),
