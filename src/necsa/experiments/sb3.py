@@ -262,10 +262,6 @@ class SB3Backbone:
         import torch
 
         model = self.model
-        logger = getattr(model, "_logger", None)  # SB3's TensorBoard writer flushes every 120 s only:
-        for fmt in getattr(logger, "output_formats", ()):  # what precedes a checkpoint must be on disk
-            if hasattr(fmt, "writer"):
-                fmt.writer.flush()
         blob = {"policy": model.policy.state_dict(), **torch_rng_state(model.device)}
         blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
         synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
