@@ -129,12 +129,18 @@ def test_config_file_and_unknown_keys(tmp_path, capsys):
 
 
 def tb_scalars(directory) -> dict[str, np.ndarray]:
-    """The scalars of the TensorBoard event files in ``directory``, per tag in step order."""
+    """The scalars of the TensorBoard event files in ``directory``, per tag in step order; a step
+    logged twice stays twice. The accumulator gives them in the order it read the files, by name:
+    a time in whole seconds, then the pid, so a killed child's file opened in the same second as
+    the resuming test process's (a lower pid) is read after it."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(directory))
     events.Reload()
-    return {tag: np.array([e.value for e in events.Scalars(tag)]) for tag in events.Tags()["scalars"]}
+    return {
+        tag: np.array([e.value for e in sorted(events.Scalars(tag), key=lambda e: e.step)])
+        for tag in events.Tags()["scalars"]
+    }
 
 
 def same_policy(a, b):
