@@ -198,9 +198,7 @@ def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
     assert main(["train", "--resume", str(killed), "--quiet"]) == 0
     a, b = tb_scalars(killed / "tb" / "sb3_1"), tb_scalars(whole / "tb" / "sb3_1")  # SB3's own: purged on resume
     assert a.keys() == b.keys() and "train/critic_loss" in b
-    # the wall-clock ones differ, and rollout/* are means over SB3's ep_info_buffer (its last 100
-    # episodes), which a checkpoint does not hold: the train/* losses are what the purge is for
-    for tag in sorted(t for t in b if t not in ("time/fps", "time/time_elapsed") and not t.startswith("rollout/")):
+    for tag in sorted(set(b) - {"time/fps", "time/time_elapsed"}):  # the wall-clock ones differ
         assert np.array_equal(a[tag], b[tag]), tag
     for name in ("eval.csv", "episodes.csv"):
         assert (killed / name).read_text() == (whole / name).read_text(), name
