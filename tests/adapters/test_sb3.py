@@ -202,3 +202,83 @@ def test_sb3_model_with_a_necsa_buffer_saves_and_loads(tmp_path):
     np.testing.assert_array_equal(copy.memory.state().keys, core.memory.state().keys)
     loaded.learn(200, reset_num_timesteps=False)  # trains on, revising with the saved memory
     assert copy.memory.n_episodes == 3 and core.memory.n_episodes == 2
+
+
+class CountingFeatures:
+    """A fixed linear map of the observations, counting its calls (what ``HiddenFeatures`` would do)."""
+
+    W = np.array([[1.0, -0.5], [0.3, 0.8], [-0.7, 0.2]])
+
+    def __init__(self) -> None:
+        self.calls: list[int] = []
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        self.calls.append(len(obs))
+        return np.asarray(obs, dtype=np.float64) @ self.W
+
+
+def hidden_core():
+    return Necsa(-np.full(2, 1.5), np.full(2, 1.5), grid=3, order=2, epsilon=1.0)
+
+
+@pytest.mark.parametrize("optimize", [False, True])
+def test_hidden_mode_revises_episodes_longer_than_the_buffer_whole(optimize):
+    """An episode longer than the buffer is revised whole, each step's vector computed from its own
+    observation (taken just before SB3 overwrites it; with ``optimize_memory_usage`` SB3 writes the
+    next observation one slot ahead, so a step's observation lives one add less)."""
+    n_envs, size = 2, 40
+    features = CountingFeatures()
+    buf = NecsaReplayBuffer(size * n_envs, obs_space, spaces.Discrete(3), "cpu", n_envs=n_envs,
+                            optimize_memory_usage=optimize, handle_timeout_termination=False,
+                            necsa=hidden_core(), mode="hidden", feature_fn=features)  # fmt: skip
+    rng = np.random.default_rng(0)
+    ref, episodes, open_eps = hidden_core(), [], [([], [], []) for _ in range(n_envs)]
+    lengths = [[25, 130, 7, 61], [97, 3, 44, 79]]  # per env, three longer than the buffer; both end together
+    ends = [np.cumsum(ls) for ls in lengths]
+    for t in range(int(min(e[-1] for e in ends))):
+        obs = rng.uniform(-1, 1, (n_envs, OBS)).astype(np.float32)
+        r = rng.normal(size=n_envs).astype(np.float32)
+        done = np.array([t + 1 in e for e in ends])
+        pos = buf.pos
+        buf.add(obs, rng.uniform(-1, 1, (n_envs, OBS)).astype(np.float32), np.zeros((n_envs, 1)), r, done,
+                [{} for _ in range(n_envs)])  # fmt: skip
+        for i in range(n_envs):
+            open_eps[i][0].append(obs[i].astype(np.float64) @ CountingFeatures.W)
+            open_eps[i][1].append(float(r[i]))
+            open_eps[i][2].append(pos)
+        for i in np.flatnonzero(done):  # episodes end in env order within one add, as the buffer does them
+            episodes.append((i, *map(np.array, open_eps[i])))
+            open_eps[i] = ([], [], [])
+    assert max(len(x) for _, x, _, _ in episodes) > 3 * size
+    last = {}
+    for env, x, r, pos in episodes:
+        revised = ref.process(x, r.astype(np.float64))
+        last[env] = (revised.revised, pos)
+    assert len(buf.necsa.memory) == len(ref.memory) > 0
+    np.testing.assert_array_equal(buf.necsa.memory.state().keys, ref.memory.state().keys)
+    np.testing.assert_allclose(buf.necsa.memory.state().sums, ref.memory.state().sums)
+    assert (buf._ep_len == 0).all()  # both envs' last episodes ended at the last add
+    for env, (revised, pos) in last.items():  # the slots that still hold it have its revised rewards
+        keep = min(len(pos), size)
+        np.testing.assert_allclose(buf.rewards[pos[len(pos) - keep :], env], revised[-keep:].astype(np.float32),
+                                   atol=1e-6)  # fmt: skip
+    assert sum(features.calls) == sum(len(x) for _, x, _, _ in episodes)  # each step featurized once
+
+
+def test_hidden_mode_featurizes_episodes_ending_together_in_one_call():
+    features = CountingFeatures()
+    buf = NecsaReplayBuffer(300, obs_space, spaces.Discrete(3), "cpu", n_envs=3, handle_timeout_termination=False,
+                            necsa=hidden_core(), mode="hidden", feature_fn=features)  # fmt: skip
+    for t in range(10):
+        o = np.full((3, OBS), 0.1 * t, np.float32)
+        buf.add(o, o, np.zeros((3, 1)), np.ones(3, np.float32), np.array([t == 9] * 3), [{}] * 3)
+    assert features.calls == [30]
+    assert buf.necsa.memory.n_episodes == 3
+
+
+def test_hidden_mode_without_feature_fn_is_a_clear_error():
+    buf = NecsaReplayBuffer(30, obs_space, spaces.Discrete(3), "cpu", handle_timeout_termination=False,
+                            necsa=hidden_core(), mode="hidden")  # fmt: skip
+    o = np.zeros((1, OBS), np.float32)
+    with pytest.raises(ValueError, match="needs feature_fn"):
+        buf.add(o, o, np.zeros((1, 1)), np.ones(1, np.float32), np.array([True]), [{}])

@@ -44,7 +44,9 @@ class NecsaReplayBuffer(ReplayBuffer):
     :param revision: ``episode`` or ``sample`` (see the module docstring).
     :param feature_fn: ``hidden`` mode: maps a batch of stored observations to the vectors the core
         abstracts (for example :class:`necsa.adapters.features.HiddenFeatures` on the Q-network's
-        conv trunk); called once per finished episode on all its observations.
+        conv trunk); called once per ``add`` that ends episodes, on all their observations, and,
+        for an episode longer than the buffer, on its oldest steps just before they are overwritten
+        (so such an episode is revised whole, as in the other modes).
     :param measure: ``returns`` (NECSA) or ``q`` (the paper's ablation: a pattern is scored by the
         average critic value of its steps). ``q`` needs ``value_fn(observations, buffer_actions)``
         returning Q for a batch; it may be set after the model is built (``buffer.value_fn = ...``).
@@ -118,12 +120,18 @@ class NecsaReplayBuffer(ReplayBuffer):
         if isinstance(action_space, spaces.Box):
             self._act_low = action_space.low.astype(np.float64).reshape(-1)
             self._act_high = action_space.high.astype(np.float64).reshape(-1)
-        # open episode of each env: vectors (none in hidden mode: features are computed at the
-        # episode's end, in one batch), raw rewards and buffer positions, grown as needed
-        self._ep_x = np.zeros((self.n_envs, 1024, 0 if mode == "hidden" else want))
+        # open episode of each env: vectors, raw rewards and buffer positions, grown as needed. In
+        # hidden mode a step's vector is computed late: at the episode's end, in one batch, or just
+        # before the buffer would overwrite the step's observation (an episode longer than the
+        # buffer); ``_ep_taken`` counts the steps whose vectors are in ``_ep_x``.
+        self._ep_x = np.zeros((self.n_envs, 1024, want))
         self._ep_r = np.zeros((self.n_envs, 1024))
         self._ep_pos = np.zeros((self.n_envs, 1024), dtype=np.int64)
         self._ep_len = np.zeros(self.n_envs, dtype=np.int64)
+        self._ep_taken = np.zeros(self.n_envs, dtype=np.int64)
+        # adds an observation survives in the buffer: SB3 with optimize_memory_usage also writes the
+        # next observation into the following slot
+        self._obs_life = self.buffer_size - 1 if optimize_memory_usage else self.buffer_size
         self.finished: list[EpisodeRecord] = []
         self.n_adds = 0  # add() calls so far
         # sample mode with an auto abstraction: per episode finished while it calibrates, its env, slots
@@ -133,6 +141,8 @@ class NecsaReplayBuffer(ReplayBuffer):
     # --------------------------------------------------------------------------- SB3 hooks
     def add(self, obs, next_obs, action, reward, done, infos) -> None:
         pos = self.pos
+        if self.mode == "hidden":  # the vectors of open-episode steps this add would overwrite, first
+            self._take_hidden(np.flatnonzero(self._ep_len - self._ep_taken >= self._obs_life))
         super().add(obs, next_obs, action, reward, done, infos)
         self.n_adds += 1
         r = np.asarray(reward, dtype=np.float64).reshape(self.n_envs)
@@ -151,7 +161,10 @@ class NecsaReplayBuffer(ReplayBuffer):
         self._ep_r[envs, t] = r
         self._ep_pos[envs, t] = pos
         self._ep_len += 1
-        for i in np.flatnonzero(np.asarray(done).reshape(self.n_envs)):
+        ended = np.flatnonzero(np.asarray(done).reshape(self.n_envs))
+        if self.mode == "hidden" and len(ended):
+            self._take_hidden(ended)  # every ending episode's remaining vectors in one batch
+        for i in ended:
             self._finish(int(i))
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
@@ -186,20 +199,31 @@ class NecsaReplayBuffer(ReplayBuffer):
         self._ep_r = np.concatenate([self._ep_r, np.zeros_like(self._ep_r)], axis=1)
         self._ep_pos = np.concatenate([self._ep_pos, np.zeros_like(self._ep_pos)], axis=1)
 
+    def _take_hidden(self, envs: np.ndarray) -> None:
+        """Hidden mode: the vectors of the open-episode steps of ``envs`` not taken yet, in one
+        ``feature_fn`` call over all of them."""
+        spans = [(int(e), int(self._ep_taken[e]), int(self._ep_len[e])) for e in envs]
+        spans = [(e, a, b) for e, a, b in spans if b > a]
+        if not spans:
+            return
+        if self.feature_fn is None:
+            raise ValueError("mode='hidden' needs feature_fn (the network's features): set buffer.feature_fn")
+        obs = np.concatenate([self.observations[self._ep_pos[e, a:b], e] for e, a, b in spans])
+        x = np.asarray(self.feature_fn(obs), dtype=np.float64)
+        if x.shape != (len(obs), self.necsa.dim):
+            raise ValueError(f"feature_fn gave shape {x.shape}, the core needs ({len(obs)}, {self.necsa.dim})")
+        i = 0
+        for e, a, b in spans:
+            self._ep_x[e, a:b] = x[i : i + b - a]
+            self._ep_taken[e] = b
+            i += b - a
+
     def _finish(self, env: int) -> None:
         t = int(self._ep_len[env])
-        self._ep_len[env] = 0
+        self._ep_len[env] = self._ep_taken[env] = 0
         x, r, pos = self._ep_x[env, :t], self._ep_r[env, :t], self._ep_pos[env, :t]
         # only the last buffer_size steps of an episode can still be in the buffer
         keep = slice(max(0, t - self.buffer_size), t)
-        if self.mode == "hidden":
-            if self.feature_fn is None:
-                raise ValueError("mode='hidden' needs feature_fn (the network's features): set buffer.feature_fn")
-            if t > self.buffer_size:
-                raise ValueError(f"an episode of {t} steps does not fit the buffer ({self.buffer_size}) in hidden mode")
-            x = np.asarray(self.feature_fn(self.observations[pos, env]), dtype=np.float64)
-            if x.shape != (t, self.necsa.dim):
-                raise ValueError(f"feature_fn gave shape {x.shape}, the core needs ({t}, {self.necsa.dim})")
         values = None
         if self.measure == "q":
             if self.value_fn is None:
@@ -247,6 +271,7 @@ class NecsaReplayBuffer(ReplayBuffer):
             "extra/ep_r": self._ep_r[:, :t],
             "extra/ep_pos": self._ep_pos[:, :t],
             "extra/ep_len": self._ep_len,
+            "extra/ep_taken": self._ep_taken,
             "extra/n_adds": np.array(self.n_adds),
             "extra/calib_env": np.array([e for e, _, _ in cal], dtype=np.int64),
             "extra/calib_len": np.array([p.shape[0] for _, p, _ in cal], dtype=np.int64),
@@ -258,10 +283,17 @@ class NecsaReplayBuffer(ReplayBuffer):
         t = arrays["extra/ep_r"].shape[1]
         while self._ep_r.shape[1] < t:
             self._grow()
-        self._ep_x[:, :t] = arrays["extra/ep_x"]
+        ep_x = arrays["extra/ep_x"]
+        if ep_x.shape[2] != self._ep_x.shape[2] and not (self.mode == "hidden" and ep_x.shape[2] == 0):
+            raise ValueError(f"the checkpoint's open episodes hold vectors of width {ep_x.shape[2]}, "
+                             f"this buffer's core takes {self._ep_x.shape[2]}")  # fmt: skip
         self._ep_r[:, :t] = arrays["extra/ep_r"]
         self._ep_pos[:, :t] = arrays["extra/ep_pos"]
         self._ep_len[:] = arrays["extra/ep_len"]
+        # hidden-mode checkpoints from before late featurization hold no vectors (none taken)
+        self._ep_taken[:] = arrays["extra/ep_taken"] if "extra/ep_taken" in arrays else 0
+        if ep_x.shape[2]:
+            self._ep_x[:, :t] = ep_x
         self.n_adds = int(arrays["extra/n_adds"])
         self._calib_eps = []
         if "extra/calib_len" in arrays:  # checkpoints from before the auto abstraction have none
