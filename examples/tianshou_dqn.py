@@ -2,13 +2,14 @@
 
     python examples/tianshou_dqn.py [--steps 30000] [--seed 0] [--no-necsa]
 
-The only change to a plain Tianshou script is the buffer: ``NecsaTianshouReplayBuffer`` (or
-``NecsaPrioritizedReplayBuffer``) sees every step the collector adds, and when an episode ends it
-hands the episode to the core and writes the revised rewards into the episode's slots, so the
-algorithm's (n-step) targets are computed from revised rewards. The observations are the
-abstracted vectors here (``state`` mode); for pixels give ``feature_fn`` (for example
-``necsa.adapters.features.HiddenFeatures`` on the Q-network's trunk, as ``necsa train --algo
-rainbow`` does). One collector env per buffer.
+The only change to a plain Tianshou script is the buffer: ``NecsaVectorReplayBuffer`` in place of
+``VectorReplayBuffer`` (``NecsaPrioritizedVectorReplayBuffer`` for a prioritized one) sees every
+step the collector adds to each of its 4 training envs' sub-buffers, and when an env's episode
+ends it hands the episode to the core (one core, one memory, for all envs) and writes the revised
+rewards into the episode's slots, so the algorithm's (n-step) targets are computed from revised
+rewards. The observations are the abstracted vectors here (``state`` mode); for pixels give
+``feature_fn`` (for example ``necsa.adapters.features.HiddenFeatures`` on the Q-network's trunk, as
+``necsa train --algo rainbow`` does).
 """
 
 from __future__ import annotations
@@ -21,22 +22,23 @@ import torch
 from tianshou.algorithm import DQN
 from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
 from tianshou.algorithm.optim import AdamOptimizerFactory
-from tianshou.data import Collector, ReplayBuffer
+from tianshou.data import Collector, VectorReplayBuffer
 from tianshou.env import DummyVectorEnv
 from tianshou.utils.net.common import Net
 from tianshou.utils.torch_utils import policy_within_training_step
 
 from necsa import Necsa
-from necsa.adapters.tianshou import NecsaTianshouReplayBuffer
+from necsa.adapters.tianshou import NecsaVectorReplayBuffer
 
 BOUND = np.array([2.4, 3.0, 0.21, 3.5])  # CartPole's states (its space is unbounded in two dims)
+ENVS = 4  # training envs, one sub-buffer each
 
 
 def run(steps: int = 30_000, seed: int = 0, necsa: bool = True, quiet: bool = False) -> dict:
     """Train, then evaluate 10 greedy episodes; returns what happened, for a caller to check."""
     torch.manual_seed(seed)
     np.random.seed(seed)  # noqa: NPY002 (Tianshou's buffers sample with numpy's global generator)
-    train_envs = DummyVectorEnv([lambda: gym.make("CartPole-v1")])
+    train_envs = DummyVectorEnv([lambda: gym.make("CartPole-v1")] * ENVS)
     test_envs = DummyVectorEnv([lambda: gym.make("CartPole-v1")])
     train_envs.seed(seed)
     test_envs.seed(seed + 10_000)
@@ -45,18 +47,18 @@ def run(steps: int = 30_000, seed: int = 0, necsa: bool = True, quiet: bool = Fa
     policy = DiscreteQLearningPolicy(model=net, action_space=space, eps_training=1.0, eps_inference=0.0)
     algorithm = DQN(policy=policy, optim=AdamOptimizerFactory(lr=2.5e-4), gamma=0.99, target_update_freq=500)
     core = Necsa(-BOUND, BOUND, grid=10, order=3, epsilon=0.5, seed=seed) if necsa else None
-    buffer = NecsaTianshouReplayBuffer(10_000, necsa=core) if necsa else ReplayBuffer(10_000)
+    buffer = NecsaVectorReplayBuffer(10_000, ENVS, necsa=core) if necsa else VectorReplayBuffer(10_000, ENVS)
     collector = Collector(algorithm, train_envs, buffer, exploration_noise=True)
     collector.reset()
     returns, records = [], []
-    step, every, starts = 0, 10, 1_000
+    step, every, starts = 0, 2 * ENVS, 1_000  # 8 steps (2 per env), then one update
     while step < steps:
         policy.set_eps_training(max(0.05, 1.0 - 0.95 * step / (0.5 * steps)))
         with policy_within_training_step(policy):
             stats = collector.collect(n_step=every, random=step < starts)
             if step + every > starts:
                 algorithm.update(buffer=buffer, sample_size=128)
-        step += every
+        step += stats.n_collected_steps
         returns += [float(g) for g in stats.returns]
         for rec in buffer.pop_finished() if necsa else ():  # what NECSA did with each finished episode
             records.append(rec)

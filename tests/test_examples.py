@@ -57,8 +57,14 @@ def test_tianshou_dqn_example_revises_the_collectors_buffer():
     out = tianshou_dqn.run(steps=2000, seed=0, quiet=True)
     records, buffer, core = out["records"], out["buffer"], out["core"]
     assert len(records) == len(out["returns"]) == core.memory.n_episodes > 20
-    edges = np.cumsum([0] + [rec.length for rec in records])
-    for rec, a, b in zip(records, edges[:-1], edges[1:], strict=True):  # each episode's slots, in order
+    envs = tianshou_dqn.ENVS
+    assert {rec.env for rec in records} == set(range(envs))  # every training env's episodes reach the core
+    size = buffer.maxsize // envs
+    start = [e * size for e in range(envs)]  # each env's sub-buffer holds its episodes in order (no wrap yet)
+    for rec in records:
+        a, b = start[rec.env], start[rec.env] + rec.length
         assert buffer.rew[a:b].sum() == pytest.approx(rec.revised_return, abs=1e-6)
         assert buffer.raw_rew[a:b].sum() == pytest.approx(rec.raw_return) == rec.length  # CartPole: 1 a step
+        start[rec.env] = b
+    assert max(s - e * size for e, s in enumerate(start)) < size
     assert any(rec.revised_return != rec.raw_return for rec in records) and np.isfinite(out["evaluation"])

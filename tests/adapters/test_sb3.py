@@ -48,7 +48,7 @@ def feed(buf, steps, n_envs, seed=0, p_done=0.08):
         pos = buf.pos
         buf.add(obs, obs, a, r, done, [{} for _ in range(n_envs)])
         for i in range(n_envs):
-            env_a = buf.env_action(a[i])
+            env_a = buf.env_action(a[i]) if hasattr(buf, "env_action") else a[i]  # SB3's own buffer: unused
             open_eps[i][0].append(np.r_[obs[i].astype(np.float64), env_a])
             open_eps[i][1].append(float(r[i]))
             open_eps[i][2].append(pos)
@@ -282,3 +282,41 @@ def test_hidden_mode_without_feature_fn_is_a_clear_error():
     o = np.zeros((1, OBS), np.float32)
     with pytest.raises(ValueError, match="needs feature_fn"):
         buf.add(o, o, np.zeros((1, 1)), np.ones(1, np.float32), np.array([True]), [{}])
+
+
+@pytest.mark.parametrize(("revision", "n_steps"), [("episode", 1), ("sample", 1), ("episode", 3)])
+def test_a_core_that_revises_nothing_samples_as_sb3s_buffer(revision, n_steps):
+    """epsilon 0: every stored array, every sampled batch (values, dtypes, device) and the n-step
+    returns must be SB3's own, with and without a VecNormalize env normalising the batch."""
+    from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from necsa.adapters.sb3 import NecsaNStepReplayBuffer
+
+    kw = dict(n_steps=n_steps, gamma=0.9) if n_steps > 1 else {}
+    theirs_cls = NStepReplayBuffer if n_steps > 1 else ReplayBuffer
+    ours_cls = NecsaNStepReplayBuffer if n_steps > 1 else NecsaReplayBuffer
+    core = Necsa(np.r_[-np.ones(OBS), act_space.low], np.r_[np.ones(OBS), act_space.high], grid=2, order=2,
+                 epsilon=0.0)  # fmt: skip
+    ours = ours_cls(60, obs_space, act_space, "cpu", n_envs=2, necsa=core, revision=revision, **kw)
+    theirs = theirs_cls(60, obs_space, act_space, "cpu", n_envs=2, **kw)
+    for buf in (ours, theirs):
+        feed(buf, 170, 2, seed=6, p_done=0.1)
+    assert core.memory.n_episodes > 10
+    for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(ours, key), getattr(theirs, key))
+        assert getattr(ours, key).dtype == getattr(theirs, key).dtype
+    norm = VecNormalize(DummyVecEnv([lambda: __import__("gymnasium").make("Pendulum-v1")]), gamma=0.9)
+    norm.obs_rms.mean, norm.obs_rms.var = np.full(OBS, 0.3), np.full(OBS, 2.0)
+    norm.ret_rms.var = np.array(4.0)
+    for env in (None, norm):
+        batches = []
+        for buf in (ours, theirs):
+            np.random.seed(3)  # noqa: NPY002 (SB3 samples with numpy's global RNG)
+            batches.append(buf.sample(32, env=env))
+        for a, b in zip(*batches, strict=True):
+            if a is None or b is None:  # SB3's discounts: n-step buffers only
+                assert a is b
+                continue
+            assert a.dtype == b.dtype and a.device == b.device
+            torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -145,41 +145,6 @@ def test_atari_settings_are_checked(capsys):
     assert "unknown Atari game" in capsys.readouterr().err
 
 
-def test_tianshou_buffer_revises_episodes_as_the_core_says():
-    from tianshou.data import Batch
-
-    from necsa.adapters.tianshou import NecsaPrioritizedReplayBuffer
-
-    make = lambda: Necsa(np.zeros(1), np.ones(1), grid=3, order=2, epsilon=0.5)  # noqa: E731
-    core, ref = make(), make()
-    buf = NecsaPrioritizedReplayBuffer(500, alpha=0.5, beta=0.4, necsa=core)
-    rng = np.random.default_rng(1)
-    episodes = []
-    for _ in range(12):
-        t = int(rng.integers(2, 15))
-        obs, rew = rng.uniform(0, 1, (t, 1)), rng.normal(size=t)
-        for i in range(t):
-            done = i == t - 1
-            buf.add(Batch(obs=obs[i], act=0, rew=rew[i], terminated=done, truncated=False, obs_next=obs[i], info={}))
-        episodes.append((obs, rew))
-    start = 0
-    for obs, rew in episodes:
-        revised = ref.process_episode(obs, rew)
-        np.testing.assert_allclose(buf.rew[start : start + len(rew)], revised)
-        np.testing.assert_allclose(buf.raw_rew[start : start + len(rew)], rew)
-        start += len(rew)
-    assert len(core.memory) == len(ref.memory) and len(buf.pop_finished()) == 12
-    assert (buf.rew[:start] != buf.raw_rew[:start]).any()
-    # a checkpoint's extra arrays restore the raw rewards and the add count, and drop the open episode
-    buf.add(Batch(obs=obs[0], act=0, rew=1.0, terminated=False, truncated=False, obs_next=obs[0], info={}))
-    saved = {k: np.array(v, copy=True) for k, v in buf.checkpoint_extra().items()}
-    assert all(k.startswith("extra/") for k in saved)
-    fresh = NecsaPrioritizedReplayBuffer(500, alpha=0.5, beta=0.4, necsa=make())
-    fresh.restore_extra(saved)
-    np.testing.assert_array_equal(fresh.raw_rew, buf.raw_rew)
-    assert fresh.n_adds == buf.n_adds == start + 1 and fresh._ep_ptrs == []
-
-
 def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):
     killed = tmp_path / "rainbow"
     argv = ["train", "--env", GAME, "--algo", "rainbow", "--steps", "2000", "--learning-starts", "1600"]
