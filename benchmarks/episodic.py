@@ -4,6 +4,7 @@
     python benchmarks/episodic.py --runs-only --seeds 0-2 # the first three seeds of every arm
     python benchmarks/episodic.py --report-only           # the report from the committed records
     python benchmarks/episodic.py --cost                  # cost per env step against TD3, side by side
+    python benchmarks/episodic.py --cost NECSA-critic-DDPG EMAC-DDPG   # of those methods (and TD3) only
 
 Arms, each an ordinary ``necsa sweep`` into ``--out`` (default ``benchmarks/results/runs/episodic``,
 whose records are committed), on Hopper-v5 and Walker2d-v5, 100k steps, evaluated every 5000 steps
@@ -89,13 +90,14 @@ def main() -> int:
     p.add_argument("--check-out", default=CHECK_OUT, help="the check's runs (--check)")
     p.add_argument("--runs-only", action="store_true")
     p.add_argument("--report-only", action="store_true")
-    p.add_argument("--cost", action="store_true", help="only the cost per gradient step (cost.json)")
+    p.add_argument("--cost", nargs="*", metavar="METHOD", choices=COST_METHODS,
+                   help="only the cost per env step against TD3 (cost.json): of all, or of those named")  # fmt: skip
     p.add_argument("--check", nargs="*", metavar="CONDITION", choices=list(CHECK),
                    help="only the EMAC Walker2d check (module docstring): its conditions' runs (all, or those "
                    "named) and emac_check.md; with --report-only only the table")  # fmt: skip
     args = p.parse_args()
-    if args.cost:
-        return write_cost(Path(args.report))
+    if args.cost is not None:
+        return write_cost(Path(args.report), names=tuple(args.cost) or COST_METHODS)
     # every arm's and the check's protocol: 100k steps, an evaluation of 10 episodes every 5000
     protocol = ["--steps", str(args.steps), "--eval-every", "5000", "--eval-episodes", "10",
                 "--workers", str(args.workers)]  # fmt: skip
@@ -303,12 +305,17 @@ def plot_check(groups: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300) -> int:
-    """Seconds per env step of TD3, DDPG, EMAC-DDPG and GEM-TD3 on Hopper, with the buffer (the
-    methods' memories) holding ``sizes`` transitions, measured in one process, the learners
-    interleaved (so a ratio is side by side): one gradient step per env step for TD3, DDPG and EMAC;
-    for GEM one refresh of every stored episode and 200 gradient steps per 100 env steps. Also EMAC's
-    cost of writing a 1000-step episode (keys, tree, priorities) and GEM's refresh alone.
+COST_METHODS = ("TD3", "DDPG", "EMAC-DDPG", "GEM-TD3", "NECSA-critic-DDPG")
+
+
+def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, names=COST_METHODS) -> int:
+    """Seconds per env step of TD3, DDPG, EMAC-DDPG, GEM-TD3 and NECSA-critic-DDPG (``names``; TD3
+    always) on Hopper, with the buffer (the methods' memories) holding ``sizes`` transitions, measured
+    in one process, the learners interleaved (so a ratio is side by side): one gradient step per env
+    step for TD3, DDPG, EMAC and NECSA-critic; for GEM one refresh of every stored episode and 200
+    gradient steps per 100 env steps. Also the cost of writing a 1000-step episode into EMAC's memory
+    (keys, tree, priorities) and NECSA-critic's (pattern keys, the memory's merge), and GEM's refresh.
+    Written to ``cost.json``, or ``cost_<names>.json`` for a subset.
     """
     import gymnasium as gym
     import numpy as np
@@ -318,6 +325,9 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300) 
     from necsa.experiments.learners import HookedDDPG, HookedTD3
     from necsa.experiments.methods.emac import EmacMethod
     from necsa.experiments.methods.gem import GemMethod
+    from necsa.experiments.methods.necsa_critic import NecsaCriticMethod
+
+    names = ("TD3", *(n for n in names if n != "TD3"))
 
     torch.set_num_threads(1)
     env = gym.make("Hopper-v5")
@@ -326,11 +336,18 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300) 
     out: dict = {"gradient_steps_timed": steps, "sizes": {}}
     for n in sizes:
         models = {}
-        for name in ("TD3", "DDPG", "EMAC-DDPG", "GEM-TD3"):
+        for name in names:
             kw = dict(learning_starts=0, buffer_size=max(sizes), seed=0, verbose=0)
             arch = dict(net_arch=[256, 256])
             if name == "EMAC-DDPG":
                 method = EmacMethod(TrainConfig(env="Hopper-v5", method="emac").resolved(), env)
+                cls, bkw = method.sb3_buffer()
+                model = HookedDDPG("MlpPolicy", env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
+                                   hooks=method.learner_hooks(), learning_rate=1e-3, batch_size=256,
+                                   policy_kwargs=arch, **kw)  # fmt: skip
+                method.attach(model)
+            elif name == "NECSA-critic-DDPG":
+                method = NecsaCriticMethod(TrainConfig(env="Hopper-v5", method="necsa-critic").resolved(), env)
                 cls, bkw = method.sb3_buffer()
                 model = HookedDDPG("MlpPolicy", env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
                                    hooks=method.learner_hooks(), learning_rate=1e-3, batch_size=256,
@@ -377,12 +394,17 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300) 
         out["sizes"][n] = {
             "seconds_per_env_step": per_step,
             "ratio_to_td3": {k: v / per_step["TD3"] for k, v in per_step.items()},
-            "emac_episode_write_seconds": float(np.median(models["EMAC-DDPG"][1])),
-            "gem_refresh_seconds": float(np.median(refresh)),
         }
+        for key, name in (("emac_episode_write_seconds", "EMAC-DDPG"),
+                          ("necsa_critic_episode_write_seconds", "NECSA-critic-DDPG")):  # fmt: skip
+            if name in models:
+                out["sizes"][n][key] = float(np.median(models[name][1]))
+        if refresh:
+            out["sizes"][n]["gem_refresh_seconds"] = float(np.median(refresh))
         print(n, json.dumps(out["sizes"][n]), flush=True)
     report.mkdir(parents=True, exist_ok=True)
-    (report / "cost.json").write_text(json.dumps(out, indent=1) + "\n")
+    suffix = "" if set(names) == set(COST_METHODS) else "_" + "_".join(names)
+    (report / f"cost{suffix}.json").write_text(json.dumps(out, indent=1) + "\n")
     return 0
 
 

@@ -221,8 +221,8 @@ FLAG_HELP = {
     "env": "Gymnasium task, e.g. Hopper-v5",
     "algo": "backbone: td3 or ddpg (MuJoCo; default: the method's, td3, EMAC ddpg), dqn or rainbow (Atari), "
     "drqv2 (DMControl pixels)",
-    "method": "necsa (default), emac (EMAC, Kuznetsov & Filchenkov 2021), gem (GEM, Hu et al. 2021) or none (the "
-    "plain backbone)",
+    "method": "necsa (default), emac (EMAC, Kuznetsov & Filchenkov 2021), gem (GEM, Hu et al. 2021), necsa-critic "
+    "(NECSA's pattern memory as a critic target, EMAC's way) or none (the plain backbone)",
     "steps": "env steps (default 100000); DrQ-v2: env frames",
     "out": "run directory (default runs/ENV-[METHOD-]ALGO-SEED)",
     "preset": "authors (default: the authors' effective values) or paper",
@@ -264,6 +264,8 @@ FLAG_HELP = {
     "emac_k": "EMAC: nearest neighbours a lookup averages (2; Swimmer 1)",
     "emac_beta": "EMAC: prioritised replay's exponent, 0: uniform (Hopper 0.1, Walker2d 0.5; else 0)",
     "emac_key_dim": "EMAC: dimensions of the random projection of [s; a] (4)",
+    "critic_alpha": "necsa-critic: weight of the pattern memory's term in the critic loss (EMAC's per task: "
+    "Hopper 0.05, Walker2d 0.1; else 0.1)",
     "checkpoint_every": "default 10000, 0: none",
     "threads": "torch threads (default 1)",
     "device": "torch device: auto (default: CUDA where there is one), cpu, cuda",

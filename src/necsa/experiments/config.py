@@ -113,6 +113,8 @@ class TrainConfig:
     emac_k: int | None = None  # nearest neighbours of a lookup
     emac_beta: float | None = None  # prioritised replay's exponent; 0: uniform sampling
     emac_key_dim: int = 4  # dimensions of the random projection of [s; a]
+    # NECSA's pattern memory as a critic target (methods/necsa_critic.py); None: EMAC's alpha for the task
+    critic_alpha: float | None = None  # weight of the memory term in the critic loss
     # GEM (Hu et al. 2021; methods/gem.py): broadcast (their code: every critic on both targets) or paired
     gem_pairing: str | None = None
     checkpoint_every: int = 10_000
@@ -312,14 +314,16 @@ class TrainConfig:
     def _check_method_settings(self) -> None:
         """A setting of another method (one with no value by default) given to this run is refused.
 
-        NECSA's own settings are exempt: every run records them (the committed baseline records do),
-        and they change nothing in a run of another method.
+        NECSA's own settings are exempt, whichever other method reads them too (``necsa-critic``
+        reads its abstraction's): every run records them (the committed baseline records do), and
+        they change nothing in a run of a method that does not read them.
         """
         defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+        exempt = set(registry.method("necsa").settings)
         for entry in registry.METHODS.values():
             if entry.name in (self.method, "necsa"):
                 continue
-            given = [k for k in entry.settings if getattr(self, k) != defaults[k]]
+            given = [k for k in entry.settings if k not in exempt and getattr(self, k) != defaults[k]]
             if given:
                 flags = ", ".join("--" + k.replace("_", "-") for k in given)
                 verb = "belongs" if len(given) == 1 else "belong"

@@ -125,6 +125,12 @@ METHODS: dict[str, MethodEntry] = {
             "gem", "GEM", "necsa.experiments.methods.gem:GemMethod", ("td3",), settings=("gem_pairing",),
             defaults="necsa.experiments.methods.gem:gem_defaults",
         ),
+        MethodEntry(
+            "necsa-critic", "NECSA-critic", "necsa.experiments.methods.necsa_critic:NecsaCriticMethod",
+            ("ddpg", "td3"), default_algo="ddpg",
+            defaults="necsa.experiments.methods.necsa_critic:necsa_critic_defaults",
+            settings=("critic_alpha", "preset", "grid", "order", "mode", "projection_dim", "projection_rule", "bounds"),
+        ),
     )
 }  # fmt: skip
 
