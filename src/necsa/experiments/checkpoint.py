@@ -15,11 +15,13 @@ wrappers) and the global numpy and Python RNGs (:func:`global_rng_state`).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
 import random
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -38,7 +40,9 @@ __all__ = [
     "check_env_savable",
     "env_state",
     "global_rng_state",
+    "checkpoint_dirs",
     "latest_checkpoint",
+    "remove_checkpoints",
     "set_env_state",
     "set_global_rng_state",
     "set_torch_rng_state",
@@ -201,11 +205,43 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+_STEP_DIR = re.compile(r"step-(\d{1,16})")  # what write_checkpoint_dir names a checkpoint
+_TMP_DIR = re.compile(r"\.tmp-[A-Za-z0-9_]{1,64}")  # what it names a checkpoint being written (mkdtemp's)
+
+
+def _own_entries(root: Path) -> tuple[list[tuple[int, Path]], list[Path]]:
+    """The checkpoints under ``root`` (real directories named ``step-N``), sorted by their step as a
+    number, and the leftovers of killed writes (``.tmp-*`` directories). Nothing else in ``root`` is
+    the package's: a symbolic link, a file or a directory of another name is never listed."""
+    steps, tmps = [], []
+    if not root.is_dir():
+        return steps, tmps
+    for p in root.iterdir():
+        if p.is_symlink() or not p.is_dir():
+            continue
+        if m := _STEP_DIR.fullmatch(p.name):
+            steps.append((int(m.group(1)), p))
+        elif _TMP_DIR.fullmatch(p.name):
+            tmps.append(p)
+    return sorted(steps), tmps
+
+
+def checkpoint_dirs(run_dir: str | os.PathLike) -> list[Path]:
+    """A run's checkpoint directories, oldest first by step (``step-999999999`` before ``step-1000000000``)."""
+    return [p for _, p in _own_entries(Path(run_dir) / "checkpoints")[0]]
+
+
 def write_checkpoint_dir(run_dir: Path, step: int, write) -> Path:
     """Atomically create ``RUN/checkpoints/step-NNNNNNNNN``: ``write(tmp)`` fills a temporary
     directory, a manifest of every file's SHA-256 is written last, and the directory is renamed.
-    The newest :data:`KEEP` checkpoints are kept; older ones and leftovers of killed writes go."""
+    The newest :data:`KEEP` checkpoints are kept; older ones and leftovers of killed writes go.
+
+    ``checkpoints`` may be a symbolic link (moved to a bigger disk): only the package's own entries
+    in it (:func:`checkpoint_dirs`, ``.tmp-*``) are ever deleted, whatever else its target holds.
+    """
     root = run_dir / "checkpoints"
+    if root.is_symlink() and not root.is_dir():
+        raise ValueError(f"{root} is a link to {os.readlink(root)}, which is not a directory: fix or remove the link")
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step-{step:09d}"
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=root))
@@ -213,18 +249,34 @@ def write_checkpoint_dir(run_dir: Path, step: int, write) -> Path:
         write(tmp)
         files = {p.relative_to(tmp).as_posix(): _sha256(p) for p in sorted(tmp.rglob("*")) if p.is_file()}
         synced_write(tmp / MANIFEST, json.dumps({"files": files}, indent=1))
+        if final.is_symlink() or (final.exists() and not final.is_dir()):
+            raise ValueError(f"{final} is not a checkpoint directory of this package: remove it")
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    done = sorted(p for p in root.glob("step-*") if p.is_dir())
-    keep = set(done[-KEEP:]) | {final}
-    for old in root.iterdir():
-        if old not in keep:
-            shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
+    steps, tmps = _own_entries(root)
+    keep = {p for _, p in steps[-KEEP:]} | {final}
+    for old in [p for _, p in steps if p not in keep] + tmps:
+        shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def remove_checkpoints(run_dir: Path) -> None:
+    """A finished run's cleanup: its checkpoints and leftovers go, then ``checkpoints`` itself if
+    nothing else is in it (a symbolic link is removed, its target and the target's other entries
+    stay)."""
+    root = run_dir / "checkpoints"
+    steps, tmps = _own_entries(root)
+    for old in [p for _, p in steps] + tmps:
+        shutil.rmtree(old, ignore_errors=True)
+    if root.is_symlink():
+        root.unlink()
+    elif root.is_dir():
+        with contextlib.suppress(OSError):  # not empty: another program's files stay, with the directory
+            root.rmdir()
 
 
 def check_checkpoint(path: Path) -> str | None:
@@ -257,7 +309,7 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     checkpoints exist but none passes, that is an error (resuming from step 0 would hide it).
     """
     root = Path(run_dir) / "checkpoints"
-    found = sorted((p for p in root.glob("step-*") if p.is_dir()), reverse=True) if root.is_dir() else []
+    found = checkpoint_dirs(run_dir)[::-1]
     failed = []
     for p in found:
         if not (p / MANIFEST).exists() and not (p / "state.json").exists():

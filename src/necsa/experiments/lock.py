@@ -12,12 +12,11 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import stat
 import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-
-from necsa.io import check_target
 
 __all__ = ["LOCK_FILE", "RunBusy", "run_lock"]
 
@@ -26,6 +25,25 @@ LOCK_FILE = ".lock"
 
 class RunBusy(ValueError):
     """Another process is writing this run directory."""
+
+
+def _open_lock(path: Path):
+    """Open (or create) the lock file for reading and writing, never through a link: a ``.lock`` that
+    is a symbolic link, a hard link to another file or not a regular file is refused, since the
+    lock rewrites the file it holds."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except OSError as e:
+        if path.is_symlink():
+            raise ValueError(f"{path} is a symbolic link (to {os.readlink(path)}), not this package's lock: "
+                             "remove it (nothing was written)") from None  # fmt: skip
+        raise ValueError(f"cannot open the run's lock {path}: {e.strerror}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:
+        os.close(fd)
+        what = "not a regular file" if not stat.S_ISREG(st.st_mode) else f"a hard link ({st.st_nlink} names)"
+        raise ValueError(f"{path} is {what}, not this package's lock: remove it (nothing was written)")
+    return os.fdopen(fd, "r+")
 
 
 @contextlib.contextmanager
@@ -41,8 +59,8 @@ def run_lock(run_dir: str | os.PathLike) -> Iterator[Path]:
         raise ValueError(f"--out {run_dir} is a file: give a new or an empty directory")
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
-    path = check_target(run_dir / LOCK_FILE)
-    f = open(path, "a+")  # noqa: SIM115 (held for the whole block; "a+" leaves the holder's line until locked)
+    path = run_dir / LOCK_FILE
+    f = _open_lock(path)
     try:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)

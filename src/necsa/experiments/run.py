@@ -29,7 +29,6 @@ import dataclasses
 import json
 import logging
 import platform
-import shutil
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
@@ -37,7 +36,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 
 from necsa import __version__
-from necsa.experiments.checkpoint import latest_checkpoint, write_checkpoint_dir
+from necsa.experiments.checkpoint import latest_checkpoint, remove_checkpoints, write_checkpoint_dir
 from necsa.experiments.config import BOOKKEEPING, RESUME_OVERRIDES
 from necsa.io import atomic_write, synced_write
 
@@ -394,7 +393,7 @@ class Run:
         if self.unit != "step":
             summary["unit"] = self.unit
         atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
-        shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # the finished run needs none
+        remove_checkpoints(run_dir)  # the finished run needs none
         return run_dir
 
 
