@@ -14,6 +14,7 @@ from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments.config import ALGOS, DEVICES, MEASURES, METHOD_NAMES, MODES, REVISIONS
 from necsa.experiments.methods.gem import PAIRINGS
 from necsa.experiments.presets import DRQV2_SCHEDULES
+from necsa.io import open_regular
 from necsa.logs import show_messages
 
 
@@ -112,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     values: dict = {}
     if args.config:
-        with open(args.config, "rb") as f:
+        with open_regular(args.config, "rb") as f:
             values.update(tomllib.load(f))
         unknown = sorted(set(values) - fields - {"necsa"})  # necsa = true/false: the older spelling of method
         if unknown:

@@ -1,4 +1,5 @@
-"""Writing files so that a crash never leaves a half-written one (numpy only, used by every layer).
+"""Writing files so that a crash never leaves a half-written one, and reading only regular files
+(numpy only, used by every layer).
 
 :func:`atomic_write` is the one writer of every file the package produces (memories, policies,
 checkpoint files, configs, CSV rewrites, reports and their figures). It writes to a temporary file
@@ -14,6 +15,10 @@ file or the new one, never a mix. It also
   that a library wraps in its own exception (``torch.save`` raises ``RuntimeError``), into an
   ``OSError`` that names the file and the cause, with the temporary file removed and the target
   untouched.
+
+:func:`open_regular` (with :func:`read_text`, :func:`read_bytes`) is how the package opens every file
+it reads: only a regular file is opened, so a FIFO or a device planted where a run's file should be
+is a one-line error, never a reader blocked forever or reading without end.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_savez", "check_target", "synced_write"]
+__all__ = ["atomic_write", "atomic_savez", "check_target", "open_regular", "read_bytes", "read_text", "synced_write"]
 
 Data = bytes | str | Callable[[BinaryIO], None]
 
@@ -168,3 +173,48 @@ def _remove(tmp: str) -> None:
 def atomic_savez(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
     """``numpy.savez`` of ``arrays`` (no pickle) into ``path``, atomically."""
     return atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+# ----------------------------------------------------------------------------------------- reading
+def open_regular(path: str | os.PathLike, mode: str = "r", newline: str | None = None):
+    """Open ``path`` (``r``, ``rb``, or ``a`` to append, creating it) only if it is a regular file.
+
+    A FIFO would block the reader forever, and a device (``/dev/zero``) would be read without end,
+    so either is refused with a ``ValueError`` naming what the path is. The check is made on the
+    opened file (``fstat``, the open itself not blocking), so a file swapped in between cannot slip
+    past it. A symbolic link to a regular file is followed.
+    """
+    path = Path(path)
+    flags = {"r": os.O_RDONLY, "rb": os.O_RDONLY, "a": os.O_WRONLY | os.O_APPEND | os.O_CREAT}[mode]
+    try:
+        fd = os.open(path, flags | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except FileNotFoundError:
+        raise
+    except OSError as e:
+        try:
+            kind = _kind(os.stat(path).st_mode)
+        except OSError:
+            kind = None
+        if kind is not None and kind != "not a regular file":
+            raise ValueError(f"{path} is {kind}, not a file: remove it or give the path of a file") from None
+        raise _error(e, f"cannot open {path}: {e.strerror}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise ValueError(f"{path} is {_kind(st.st_mode)}, not a file: remove it or give the path of a file")
+    os.set_blocking(fd, True)
+    if mode == "rb":
+        return os.fdopen(fd, "rb")
+    return os.fdopen(fd, mode, newline=newline, encoding="utf-8")
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """The text of a regular file (:func:`open_regular`'s checks)."""
+    with open_regular(path) as f:
+        return f.read()
+
+
+def read_bytes(path: str | os.PathLike) -> bytes:
+    """The bytes of a regular file (:func:`open_regular`'s checks)."""
+    with open_regular(path, "rb") as f:
+        return f.read()

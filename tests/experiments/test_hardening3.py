@@ -83,3 +83,218 @@ def test_the_lock_is_never_a_link_or_a_special_file(tmp_path, kind):
     assert ".lock" in proc.stderr and "remove it" in proc.stderr or "cannot open" in proc.stderr
     assert victim.read_text() == "line 1\nline 2\n" and sorted(p.name for p in out.iterdir()) == [".lock"]
     assert not (tmp_path / "missing").exists()
+
+
+# ----------------------------------------------------------------------------------------- readers
+@pytest.fixture
+def finished_run(tmp_path):
+    run = tmp_path / "runs" / "r0"
+    assert main([*TRAIN_OK, *TINY, "--steps", "300", "--no-necsa", "--out", str(run)]) == 0
+    return run
+
+
+@pytest.mark.parametrize("name", ["eval.csv", "config.json", "summary.json"])
+def test_a_fifo_in_a_run_is_refused_by_the_report_not_waited_on(finished_run, tmp_path, name):
+    (finished_run / name).unlink()
+    os.mkfifo(finished_run / name)
+    proc = run_cli(["report", str(finished_run.parent), "--out", str(tmp_path / "rep")], tmp_path)  # 120 s cap
+    assert "Traceback" not in proc.stderr
+    if name == "summary.json":  # an unreadable summary makes a run unfinished: skipped, said so
+        assert "unfinished" in proc.stderr or "no finished runs" in proc.stderr
+    else:
+        assert proc.returncode == 2 and "a FIFO, not a file" in proc.stderr
+
+
+def test_fifos_and_devices_are_refused_wherever_the_package_reads(tmp_path):
+    from necsa import Necsa
+    from necsa.experiments.config import load_config
+    from necsa.io import read_text
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for read in (read_text, Necsa.load):
+        with pytest.raises(ValueError, match="a FIFO, not a file"):
+            read(fifo)
+    (tmp_path / "cfg").mkdir()
+    os.mkfifo(tmp_path / "cfg" / "config.json")
+    with pytest.raises(ValueError, match="a FIFO, not a file"):
+        load_config(tmp_path / "cfg")
+    with pytest.raises(ValueError, match="a character device, not a file"):
+        read_text("/dev/zero")
+    proc = run_cli(["train", "--config", str(fifo), "--quiet"], tmp_path)
+    assert_refused(proc, "a FIFO TOML file")
+
+
+def test_a_sweep_refuses_a_fifo_log_instead_of_hanging(tmp_path):
+    out = tmp_path / "S"
+    run = out / "InvertedPendulum-v5-td3-0"
+    run.mkdir(parents=True)
+    os.mkfifo(run / "log.txt")
+    proc = run_cli(["sweep", "--env", "InvertedPendulum-v5", "--method", "none", "--seeds", "0", "--steps", "200",
+                    "--learning-starts", "200", "--quiet", "--out", str(out)], tmp_path)  # fmt: skip
+    assert proc.returncode != 0 and "a FIFO, not a file" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# ----------------------------------------------------------------------------------------- resume
+@pytest.fixture(scope="module")
+def two_checkpoints(tmp_path_factory):
+    """A run SIGKILLed after its second checkpoint (copied by each test that edits it)."""
+    run = tmp_path_factory.mktemp("two") / "run"
+    argv = [*TRAIN_OK, *TINY, "--steps", "1500", "--checkpoint-every", "300", "--no-necsa", "--out", str(run)]
+    kill_after_first_checkpoint(argv, run, checkpoints=2)
+    return run
+
+
+def rehash(checkpoint: Path) -> None:
+    """Rewrite a checkpoint's manifest for its files as they are now (what a crafted file would do)."""
+    import hashlib
+    import json
+
+    files = {p.relative_to(checkpoint).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+             for p in sorted(checkpoint.rglob("*")) if p.is_file() and p.name != "manifest.json"}  # fmt: skip
+    (checkpoint / "manifest.json").write_text(json.dumps({"files": files}))
+
+
+def craft_pickle(path: Path, marker: Path) -> None:
+    import torch
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    torch.save({"policy": Evil()}, path)
+
+
+@pytest.mark.parametrize("craft", ["pickle", "zeros", "wrong_keys", "step"])
+def test_a_checkpoint_that_passes_its_manifest_but_does_not_load_falls_back(two_checkpoints, tmp_path, craft):
+    import json
+
+    import torch
+
+    from necsa.experiments.checkpoint import checkpoint_dirs
+
+    run = tmp_path / "run"
+    shutil.copytree(two_checkpoints, run)
+    newest = checkpoint_dirs(run)[-1]
+    marker = tmp_path / "PWNED"
+    if craft == "pickle":
+        craft_pickle(newest / "model.pt", marker)
+    elif craft == "zeros":
+        (newest / "model.pt").write_bytes(bytes(100))
+    elif craft == "wrong_keys":
+        blob = torch.load(newest / "model.pt", weights_only=True)
+        blob["policy"] = {"nonsense": torch.zeros(3)}
+        torch.save(blob, newest / "model.pt")
+    else:
+        state = json.loads((newest / "state.json").read_text())
+        state["num_timesteps"] = -100
+        (newest / "state.json").write_text(json.dumps(state))
+    rehash(newest)
+    proc = run_cli(["train", "--resume", str(run), "--quiet"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "weights_only" not in proc.stderr and not marker.exists()
+    assert f"{newest.name} failed its check" in proc.stderr and "cannot be loaded" not in proc.stdout
+    steps = [int(line.split(",")[0]) for line in (run / "eval.csv").read_text().splitlines()[1:]]
+    assert steps == [300, 600, 900, 1200, 1500]
+    assert json.loads((run / "summary.json").read_text())["resumed_at"] == [300]  # from the one before
+
+
+def test_every_checkpoint_unreadable_is_one_line(two_checkpoints, tmp_path):
+    from necsa.experiments.checkpoint import checkpoint_dirs
+
+    run = tmp_path / "run"
+    shutil.copytree(two_checkpoints, run)
+    for ckpt in checkpoint_dirs(run):
+        (ckpt / "model.pt").write_bytes(bytes(100))
+        rehash(ckpt)
+    proc = run_cli(["train", "--resume", str(run), "--quiet"], tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr  # the newest's warning, then the error
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("necsa: error:") and "no checkpoint passes its check" in last
+    assert "model.pt holds something other" in last and "weights_only" not in proc.stderr
+
+
+@pytest.mark.parametrize("damage", ["eval_deleted", "episodes_cut"])
+def test_a_resume_refuses_logs_with_fewer_rows_than_its_checkpoint(two_checkpoints, tmp_path, damage):
+    run = tmp_path / "run"
+    shutil.copytree(two_checkpoints, run)
+    before = tree(run)
+    if damage == "eval_deleted":
+        (run / "eval.csv").unlink()
+    else:
+        lines = (run / "episodes.csv").read_text().splitlines(keepends=True)
+        (run / "episodes.csv").write_text("".join(lines[:3]))
+    changed = tree(run)
+    proc = run_cli(["train", "--resume", str(run), "--quiet"], tmp_path)
+    assert_refused(proc, damage)
+    assert "deleted or cut" in proc.stderr
+    after = {k: v for k, v in tree(run).items() if k != ".lock"}
+    assert after == {k: v for k, v in changed.items() if k != ".lock"} and before
+
+
+def test_resume_overrides_are_checked_like_new_settings(two_checkpoints, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(two_checkpoints, run)
+    for bad in ("0", "-3"):
+        proc = run_cli(["train", "--resume", str(run), "--threads", bad, "--quiet"], tmp_path)
+        assert_refused(proc, f"--threads {bad}")
+        assert "--threads must be >= 1" in proc.stderr
+
+
+# ----------------------------------------------------------------------------------------- numbers
+@pytest.mark.parametrize("beta", [0.5, 200.0, 300.0, 2000.0])
+def test_emac_priorities_stay_prioritised_for_any_beta(beta):
+    """``G ** beta`` overflowed to inf for a large beta and sampling fell back to uniform, silently."""
+    import numpy as np
+
+    from tests.experiments.test_methods import _buffer
+
+    buf, _ = _buffer(beta=beta)
+    for t in range(200):  # one episode of 200 rewards of 1: returns up to 86.6
+        buf.add(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 2)), np.array([1.0]), np.array([t == 199]), [{}])
+    assert buf._cdf is not None and np.isfinite(buf._cdf).all()
+    g = buf.returns[: buf.size]
+    logp = beta * (np.log(g) - np.log(g.max()))
+    want = np.exp(logp) / np.exp(logp).sum()
+    np.testing.assert_allclose(np.diff(buf._cdf, prepend=0.0), want, rtol=1e-6, atol=1e-12)  # (a cdf's differences)
+
+
+@pytest.mark.parametrize(
+    ("typed", "stored", "core_range"),
+    [("0,1234567", "0,1234567", (0.0, 1234567.0)), ("1000000,1000001", "1000000,1000001", (1e6, 1000001.0)),
+     ("0:1000.001", "0,1000.001", (0.0, 1000.001)), ("-0.1,0.3", "-0.1,0.3", (-0.1, 0.3))],
+)  # fmt: skip
+def test_a_score_range_is_kept_exactly_as_typed(typed, stored, core_range):
+    import gymnasium as gym
+
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.methods.necsa import build_core
+
+    config = TrainConfig(env="Hopper-v5", score_range=typed).resolved()
+    assert config.score_range == stored
+    assert tuple(build_core(config, gym.make("Hopper-v5")).config.score_range) == core_range
+
+
+def test_a_sweep_over_nearby_score_ranges_makes_one_run_each(tmp_path, capsys):
+    values = "0:1000,0:1000.001,0:1234567,0:1234568"
+    assert main(["sweep", "--env", "Hopper-v5", "--method", "necsa", "--set", f"score_range={values}", "--seeds", "0",
+                 "--dry-run", "--out", str(tmp_path / "S")]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    for name in ("score_range=0,1000-", "score_range=0,1000.001-", "score_range=0,1234567-", "score_range=0,1234568-"):
+        assert name in out, out
+
+
+# ----------------------------------------------------------------------------------------- sweeps
+def test_a_sweep_never_hands_back_a_finished_run_of_other_settings(tmp_path):
+    out = tmp_path / "S"
+    base = ["sweep", "--env", "InvertedPendulum-v5", "--method", "none", "--seeds", "0", "--eval-episodes", "1",
+            "--quiet", "--out", str(out)]  # fmt: skip
+    assert main([*base, "--steps", "300", "--learning-starts", "300"]) == 0
+    before = tree(out)
+    proc = run_cli([*base, "--steps", "400", "--learning-starts", "300"], tmp_path)
+    assert_refused(proc, "a finished run with other --steps")
+    assert "finished run with other settings (steps differ)" in proc.stderr
+    assert {k: v for k, v in tree(out).items() if not k.endswith(".lock")} == {
+        k: v for k, v in before.items() if not k.endswith(".lock")
+    }
+    assert main([*base, "--steps", "300", "--learning-starts", "300"]) == 0  # the same settings: skipped

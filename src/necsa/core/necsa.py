@@ -19,7 +19,7 @@ from necsa.core.hashing import pattern_keys
 from necsa.core.memory import EpisodicMemory, MemoryState, TableState
 from necsa.core.stream import EpisodeStream
 from necsa.core.values import LIMIT, Revision, as_floats, check_finite
-from necsa.io import atomic_savez
+from necsa.io import atomic_savez, open_regular
 
 __all__ = ["Necsa", "NecsaConfig", "Revision", "FORMAT_VERSION", "BASELINES", "FORMS", "PROJECTION_RULES"]
 
@@ -778,7 +778,7 @@ def _unpickle(data: bytes) -> Necsa:
 def _read(path: Path, source: io.BytesIO | None = None) -> tuple[dict, dict[str, np.ndarray]]:
     """A saved core's metadata and arrays, from ``path`` or from ``source`` (then ``path`` only names it)."""
     try:
-        with np.load(path if source is None else source, allow_pickle=False) as f:
+        with open_regular(path, "rb") if source is None else source as fh, np.load(fh, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
     except FileNotFoundError:
         raise

@@ -24,12 +24,13 @@ import random
 import re
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from necsa.io import synced_write
+from necsa.io import open_regular, read_text, synced_write
 
 __all__ = [
     "CHECKPOINT_VERSION",
@@ -40,8 +41,11 @@ __all__ = [
     "check_env_savable",
     "env_state",
     "global_rng_state",
+    "CheckpointUnreadable",
     "checkpoint_dirs",
     "latest_checkpoint",
+    "load_npz",
+    "load_torch",
     "remove_checkpoints",
     "set_env_state",
     "set_global_rng_state",
@@ -199,7 +203,7 @@ KEEP = 2  # checkpoints kept: when the newest fails its check, the run resumes f
 
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -279,6 +283,40 @@ def remove_checkpoints(run_dir: Path) -> None:
             root.rmdir()
 
 
+class CheckpointUnreadable(ValueError):
+    """A checkpoint that passed its manifest check but cannot be loaded into this run (its files are not
+    what this package saves, or do not fit the run's model); ``checkpoint`` is its directory."""
+
+    def __init__(self, checkpoint: Path, why: str) -> None:
+        super().__init__(f"checkpoint {checkpoint.name} of {checkpoint.parent.parent} cannot be loaded: {why}")
+        self.checkpoint, self.why = checkpoint, why
+
+
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a checkpoint's ``.npz`` (no pickle), read only from a regular file."""
+    try:
+        with open_regular(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
+        raise CheckpointUnreadable(path.parent, f"{path.name}: {str(e).splitlines()[0][:200]}") from None
+
+
+def load_torch(path: Path, map_location: Any = None) -> Any:
+    """A checkpoint's ``model.pt`` (``torch.load(weights_only=True)``: tensors and plain values only,
+    so no code in it runs), read only from a regular file. Anything else is
+    :class:`CheckpointUnreadable`, never torch's own advice to load it unsafely."""
+    import pickle
+
+    import torch
+
+    try:
+        with open_regular(path, "rb") as f:
+            return torch.load(f, weights_only=True, map_location=map_location)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile):
+        why = f"{path.name} holds something other than the tensors and plain values this package saves, or is damaged"
+        raise CheckpointUnreadable(path.parent, why + " (it was not loaded)") from None
+
+
 def check_checkpoint(path: Path) -> str | None:
     """Why a checkpoint directory cannot be trusted (a file missing, added or changed since it was
     written), or None if every file matches its manifest. Checkpoints written before manifests
@@ -287,7 +325,7 @@ def check_checkpoint(path: Path) -> str | None:
     if not manifest.exists():
         return None if (path / "state.json").exists() else "incomplete: no manifest and no state.json"
     try:
-        files = json.loads(manifest.read_text())["files"]
+        files = json.loads(read_text(manifest))["files"]
         if not isinstance(files, dict):
             raise TypeError
     except (OSError, ValueError, KeyError, TypeError):
@@ -302,15 +340,17 @@ def check_checkpoint(path: Path) -> str | None:
     return None
 
 
-def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+def latest_checkpoint(run_dir: str | os.PathLike, unreadable: dict[str, str] | None = None) -> Path | None:
     """The newest checkpoint of a run directory that passes :func:`check_checkpoint`, or None if there is none.
 
     A newer checkpoint that fails its check is named in a warning (logger ``necsa``), and the one before is used. If
     checkpoints exist but none passes, that is an error (resuming from step 0 would hide it).
+    ``unreadable`` maps the names of checkpoints already found not to load to why (they fail the same way).
     """
     root = Path(run_dir) / "checkpoints"
     found = checkpoint_dirs(run_dir)[::-1]
-    failed = []
+    failed = [(p.name, (unreadable or {})[p.name]) for p in found if p.name in (unreadable or {})]
+    found = [p for p in found if p.name not in (unreadable or {})]
     for p in found:
         if not (p / MANIFEST).exists() and not (p / "state.json").exists():
             continue  # never completed (written before manifests existed, and killed): not a checkpoint

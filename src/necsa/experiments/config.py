@@ -20,6 +20,7 @@ from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments import registry
 from necsa.experiments.envs import is_atari, is_dmc
 from necsa.experiments.presets import drqv2_settings, get_preset
+from necsa.io import read_text
 
 __all__ = [
     "ALGOS",
@@ -143,7 +144,7 @@ class TrainConfig:
         values["order"] = preset.order if preset else 3
         if self.score_range is not None:  # one spelling per range, so that runs group and name alike
             sr = parse_score_range(self.score_range)
-            values["score_range"] = "seen" if sr is None else f"{sr[0]:g},{sr[1]:g}"
+            values["score_range"] = "seen" if sr is None else f"{_exact(sr[0])},{_exact(sr[1])}"
         keep = {k: v for k, v in values.items() if getattr(self, k) is None or k in ("score_range", "schedule")}
         out = dataclasses.replace(self, **keep)
         if out.projection_dim == "auto" and out.calibration_steps is None:  # calibrate on the random warm-up
@@ -347,6 +348,12 @@ def entry_default(method: str) -> str:
     return registry.method(method).default_algo
 
 
+def _exact(x: float) -> str:
+    """``x`` written so that it reads back as the same float: ``1000`` for 1000.0, ``1234567`` (not
+    ``%g``'s ``1.23457e+06``), ``0.1`` (the shortest repr that round-trips)."""
+    return str(int(x)) if x.is_integer() and abs(x) < 2**53 else repr(x)
+
+
 def parse_score_range(text: str) -> tuple[float, float] | None:
     """``"seen"`` -> None (the returns seen, SPEC 8); ``"0,1000"`` or ``"0:1000"`` -> (0.0, 1000.0)."""
     if str(text).strip().lower() == "seen":
@@ -370,7 +377,7 @@ def load_config(run_dir: str | os.PathLike) -> TrainConfig:
     if not path.exists():
         raise ValueError(f"{run_dir} is not a run directory (no config.json)")
     try:
-        record = json.loads(path.read_text())
+        record = json.loads(read_text(path))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: not a readable run config ({e})") from None
     if not isinstance(record, dict) or "env" not in record:

@@ -38,9 +38,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from necsa.adapters.record import EpisodeRecord
-from necsa.experiments.checkpoint import set_torch_rng_state, torch_rng_state
+from necsa.experiments.checkpoint import load_npz, load_torch, set_torch_rng_state, torch_rng_state
 from necsa.experiments.dmc import ACTION_REPEAT, FRAMES, dmc_state, make_dmc_env, set_dmc_state
-from necsa.io import atomic_write, synced_write
+from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -443,14 +443,13 @@ class DrQv2Backbone:
         synced_write(directory / "state.json", json.dumps(state))
 
     def restore(self, directory: Path) -> None:
-        state = json.loads((directory / "state.json").read_text())
-        blob = torch.load(directory / "model.pt", weights_only=True, map_location=self.device)
+        state = json.loads(read_text(directory / "state.json"))
+        blob = load_torch(directory / "model.pt", map_location=self.device)
         for k, m in self._modules().items():
             m.load_state_dict(blob[f"net/{k}"])
         for k, o in self.opts.items():
             o.load_state_dict(blob[f"opt/{k}"])
-        with np.load(directory / "buffer.npz", allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
+        arrays = load_npz(directory / "buffer.npz")
         self.buffer.restore(state["buffer"], arrays)
         self.env.reset()
         for env, prefix in ((self.env, "env"), (self.eval_env, "eval_env")):

@@ -23,10 +23,10 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from necsa.adapters.record import EpisodeRecord
-from necsa.experiments.checkpoint import global_rng_state, set_global_rng_state
+from necsa.experiments.checkpoint import global_rng_state, load_npz, load_torch, set_global_rng_state
 from necsa.experiments.envs import make_env
 from necsa.experiments.run import EVAL_EPSILON
-from necsa.io import atomic_write, synced_write
+from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -170,13 +170,12 @@ class RainbowBackbone:
         import torch
 
         algorithm, buffer = self.algorithm, self.buffer
-        state = json.loads((directory / "state.json").read_text())
-        blob = torch.load(directory / "model.pt", weights_only=True)
+        state = json.loads(read_text(directory / "state.json"))
+        blob = load_torch(directory / "model.pt")
         algorithm.load_state_dict(blob["algorithm"])
         algorithm.optim.load_state_dict(blob["optim"])
         algorithm._iter = state["algorithm_iter"]
-        with np.load(directory / "buffer.npz", allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
+        arrays = load_npz(directory / "buffer.npz")
         buffer._meta = _unflatten({k.removeprefix("meta/"): v for k, v in arrays.items() if k.startswith("meta/")})
         tree = {k: v for k, v in vars(buffer.weight).items() if k != "_min"}
         buffer.weight.__setstate__(dict(tree, _value=arrays["weight"]))  # rebuilds the min tree too

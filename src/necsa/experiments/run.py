@@ -36,9 +36,14 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 
 from necsa import __version__
-from necsa.experiments.checkpoint import latest_checkpoint, remove_checkpoints, write_checkpoint_dir
+from necsa.experiments.checkpoint import (
+    CheckpointUnreadable,
+    latest_checkpoint,
+    remove_checkpoints,
+    write_checkpoint_dir,
+)
 from necsa.experiments.config import BOOKKEEPING, RESUME_OVERRIDES
-from necsa.io import atomic_write, synced_write
+from necsa.io import atomic_write, open_regular, read_text, synced_write
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -153,12 +158,12 @@ class CsvLog:
     def __init__(self, path: Path, columns: list[str]) -> None:
         header = None
         if path.exists() and path.stat().st_size:
-            with path.open(newline="") as f:
+            with open_regular(path, newline="") as f:
                 header = f.readline().rstrip("\n").split(",")
             missing = sorted(set(header) - set(columns))
             if missing:
                 raise ValueError(f"{path}: its columns {', '.join(missing)} are not ones this necsa logs")
-        self._f = path.open("a", newline="")
+        self._f = open_regular(path, "a", newline="")
         self._w = csv.writer(self._f, lineterminator="\n")
         self.columns = header or columns
         if header is None:
@@ -173,18 +178,34 @@ class CsvLog:
         self._f.close()
 
 
+def _csv_lines(path: Path) -> list[str]:
+    if not path.exists():
+        return []
+    with open_regular(path, newline="") as f:
+        return f.readlines()
+
+
+def check_rows(path: Path, rows: int) -> None:
+    """Refuse a log holding fewer than the ``rows`` rows a checkpoint recorded (deleted or cut since):
+    resuming would lose those rows without a word."""
+    have = max(len(_csv_lines(path)) - 1, 0)
+    if have < rows:
+        raise ValueError(
+            f"{path} holds {have} rows, but the checkpoint was written after {rows}: the file was deleted or cut "
+            "since; put it back, or remove the run's checkpoints to train it again from step 0"
+        )
+
+
 def truncate_csv(path: Path, rows: int) -> None:
-    """Keep the header and the first ``rows`` rows (atomically)."""
-    lines = []
-    if path.exists():
-        with path.open(newline="") as f:
-            lines = f.readlines()
-    atomic_write(path, "".join(lines[: rows + 1]))
+    """Keep the header and the first ``rows`` rows (atomically): the rows a checkpoint recorded
+    (:func:`check_rows` first)."""
+    check_rows(path, rows)
+    atomic_write(path, "".join(_csv_lines(path)[: rows + 1]))
 
 
 def count_rows(path: Path) -> int:
     """Rows of a CSV file below its header."""
-    with path.open() as f:
+    with open_regular(path) as f:
         return sum(1 for _ in f) - 1
 
 
@@ -317,12 +338,12 @@ class Run:
         return write_checkpoint_dir(self.run_dir, step, write)
 
     # ------------------------------------------------------------------ start and finish
-    def _start(self, resume: bool) -> None:
+    def _start(self, resume: bool, unreadable: dict[str, str] | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
         from tqdm import tqdm
 
         run_dir, config = self.run_dir, self.config
-        checkpoint = latest_checkpoint(run_dir) if resume else None
+        checkpoint = latest_checkpoint(run_dir, unreadable) if resume else None
         learned = None
         if resume and checkpoint is None:
             log.warning("%s has no checkpoint yet: starting it again from step 0", run_dir)
@@ -337,13 +358,24 @@ class Run:
                 (run_dir / name).unlink(missing_ok=True)
         else:
             if (checkpoint / RUN_STATE).exists():
-                extra = json.loads((checkpoint / RUN_STATE).read_text())
+                extra = json.loads(read_text(checkpoint / RUN_STATE))
             else:  # written before run.json existed: the bookkeeping is in the backbone's state.json
-                extra = json.loads((checkpoint / "state.json").read_text())["run"]
+                extra = json.loads(read_text(checkpoint / "state.json"))["run"]
             recorded = extra.pop("config", None)
             learned = extra.pop("learned", None)  # None in a checkpoint written before it was kept
             check_resumable(dataclasses.asdict(config), recorded, int(extra["checkpoint_step"]), checkpoint)
-            self.backbone.restore(checkpoint)
+            for name, key in (("eval.csv", "eval_rows"), ("episodes.csv", "episode_rows")):
+                check_rows(run_dir / name, int(extra[key]))  # before anything is loaded or said
+            try:
+                self.backbone.restore(checkpoint)
+            except CheckpointUnreadable:
+                raise
+            except (RuntimeError, KeyError, IndexError, TypeError, ValueError) as e:  # torch's load_state_dict...
+                why = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+                raise CheckpointUnreadable(checkpoint, f"its saved state does not fit this run ({why})") from None
+            if self.backbone.step != int(extra["checkpoint_step"]):
+                raise CheckpointUnreadable(checkpoint, f"its model is at {self.unit} {self.backbone.step}, its "
+                                           f"run.json at {extra['checkpoint_step']}")  # fmt: skip
             log.info("%s: resuming from its checkpoint at %s %d", run_dir, self.unit, self.backbone.step)
             self.state.update(extra)
             if "cpu_seconds" not in extra:  # a checkpoint written before the CPU time was kept
@@ -397,12 +429,17 @@ class Run:
         return run_dir
 
 
-def execute(config: TrainConfig, backbone_class: type, method: Method, resume: bool) -> Path:
+def execute(config: TrainConfig, backbone_class: type, method: Method, resume: bool,
+            unreadable: dict[str, str] | None = None) -> Path:  # fmt: skip
     """Train (or, with ``resume``, continue from its last checkpoint) one run of a method on a
-    backbone; return its directory."""
+    backbone; return its directory. ``unreadable``: checkpoints not to resume from (name -> why).
+
+    A checkpoint that cannot be loaded raises :class:`~necsa.experiments.checkpoint.CheckpointUnreadable`
+    before anything of the run directory changes (the caller may build a fresh backbone and method and
+    resume from the one before)."""
     backbone = backbone_class(config, method, config.run_dir)
     run = Run(config, method, backbone)
-    run._start(resume)
+    run._start(resume, unreadable)
     try:
         backbone.train(run)
         if run.state["last_eval_step"] != config.steps:

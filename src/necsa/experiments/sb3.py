@@ -37,6 +37,8 @@ from necsa.experiments.checkpoint import (
     check_env_savable,
     env_state,
     global_rng_state,
+    load_npz,
+    load_torch,
     set_env_state,
     set_global_rng_state,
     set_torch_rng_state,
@@ -44,7 +46,7 @@ from necsa.experiments.checkpoint import (
 )
 from necsa.experiments.envs import is_atari, make_env
 from necsa.experiments.run import EVAL_EPSILON
-from necsa.io import atomic_write, synced_write
+from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -295,20 +297,18 @@ class SB3Backbone:
     def restore(self, directory: Path) -> None:
         """Load a checkpoint into this freshly built model, its envs and core (the envs are reset
         first so that their wrappers accept steps, then overwritten)."""
-        import torch
 
         model = self.model
-        state = json.loads((directory / "state.json").read_text())
+        state = json.loads(read_text(directory / "state.json"))
         if state.get("version") != CHECKPOINT_VERSION:
             raise ValueError(
                 f"{directory}: checkpoint version {state.get('version')!r}, this necsa reads {CHECKPOINT_VERSION}"
             )
-        blob = torch.load(directory / "model.pt", weights_only=True)
+        blob = load_torch(directory / "model.pt")
         model.policy.load_state_dict(blob["policy"])
         for k, opt in _optimizers(model.policy).items():
             opt.load_state_dict(blob[f"optimizer/{k}"])
-        with np.load(directory / "buffer.npz", allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
+        arrays = load_npz(directory / "buffer.npz")
         model._last_obs = arrays.pop("last_obs")
         model._last_original_obs = arrays.pop("last_original_obs", None)
         env_arrays = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("env/")]}

@@ -42,7 +42,7 @@ from necsa.experiments.train import (
     settings_diff,
     train_locked,
 )
-from necsa.io import atomic_write
+from necsa.io import atomic_write, open_regular
 
 __all__ = [
     "SWEEP_FIXED",
@@ -164,7 +164,7 @@ def load_sweep_file(path: str | os.PathLike) -> dict[str, Any]:
     import tomllib
 
     try:
-        with open(path, "rb") as f:
+        with open_regular(path, "rb") as f:
             spec = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: not a valid TOML file ({e})") from None
@@ -316,10 +316,26 @@ def check_buildable(configs: Iterable[TrainConfig]) -> None:
 
 
 # ----------------------------------------------------------------------------------------- one run
+def finished_as_asked(config: TrainConfig) -> bool:
+    """Whether ``config``'s run directory holds a finished run of these settings; one finished with
+    other settings (a sweep rerun with other ``--steps``...) is refused, naming them, since skipping it
+    would hand back the old run as the new one."""
+    run_dir = config.run_dir
+    if not is_finished(run_dir):
+        return False
+    diff = settings_diff(load_config(run_dir), config.resolved())
+    if diff:
+        raise ValueError(
+            f"{run_dir} is a finished run with other settings ({', '.join(diff)} differ): remove it, "
+            "or give the sweep another --out (nothing was run)"
+        )
+    return True
+
+
 def run_one(config: TrainConfig) -> str:
     """Run, resume or skip one run of a sweep; return ``finished``, ``skipped``, ``busy`` or ``failed``."""
     run_dir = config.run_dir
-    if is_finished(run_dir):
+    if finished_as_asked(config):
         return "skipped"
     try:
         with run_lock(run_dir):
@@ -405,8 +421,8 @@ def run_sweep(
     configs = [dataclasses.replace(c, quiet=True, threads=c.threads or 1) for c in configs]
     status: dict[str, str] = {}
     todo = []
-    for c in configs:
-        if is_finished(c.run_dir):
+    for c in configs:  # every finished run is checked before any run starts
+        if finished_as_asked(c):
             status[c.out] = "skipped"
         else:
             todo.append(c)
@@ -442,7 +458,7 @@ def _run_local(todo, workers, status, bar, show) -> None:
             while pending and len(running) < workers:
                 c = pending.pop(0)
                 c.run_dir.mkdir(parents=True, exist_ok=True)
-                log = open(c.run_dir / "log.txt", "a")  # noqa: SIM115 (closed when the run ends)
+                log = open_regular(c.run_dir / "log.txt", "a")  # closed when the run ends; never a FIFO
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "necsa.experiments.sweep", _config_json(c)],
                     stdout=log,

@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 from necsa.experiments import registry
+from necsa.experiments.checkpoint import CheckpointUnreadable
 from necsa.experiments.config import (
     BOOKKEEPING,
     RESUME_OVERRIDES,
@@ -135,6 +136,7 @@ def resume_locked(run_dir: str | os.PathLike, **overrides) -> Path:
     config = load_config(run_dir)
     config.out = str(run_dir)
     config = dataclasses.replace(config, **overrides)
+    config.validate()  # the overrides are checked as a new run's settings are (--threads 0 ...)
     if is_finished(run_dir):
         raise ValueError(f"{run_dir} is finished (summary.json exists): nothing to resume")
     return _run(config, resume=True)
@@ -149,12 +151,17 @@ def _run(config: TrainConfig, resume: bool) -> Path:
         raise ValueError("--device cuda: torch sees no CUDA device here; use --device cpu or auto (nothing was run)")
     torch.set_num_threads(config.threads)
     entry = registry.backbone(config.algo)
-    probe = make_env(config.env) if entry.inputs == "vector" else None  # the spaces a method sizes itself by
-    try:
-        if probe is not None:
-            check_vector_spaces(probe, config.env, config.algo)
-        method = registry.load(registry.method(config.method).target)(config, probe)
-    finally:
-        if probe is not None:
-            probe.close()
-    return execute(config, registry.load(entry.target), method, resume)
+    unreadable: dict[str, str] = {}  # checkpoints that passed their check but could not be loaded
+    while True:
+        probe = make_env(config.env) if entry.inputs == "vector" else None  # the spaces a method sizes itself by
+        try:
+            if probe is not None:
+                check_vector_spaces(probe, config.env, config.algo)
+            method = registry.load(registry.method(config.method).target)(config, probe)
+        finally:
+            if probe is not None:
+                probe.close()
+        try:
+            return execute(config, registry.load(entry.target), method, resume, unreadable)
+        except CheckpointUnreadable as e:  # nothing changed yet: a fresh backbone and method take the one before
+            unreadable[e.checkpoint.name] = e.why

@@ -133,9 +133,17 @@ def emac_buffer_class() -> type:
             if self.beta > 0 and n:
                 g = self.returns[:n]
                 low = float(g.min())
-                p = (g + abs(low)) ** self.beta if low < 0 else g**self.beta
+                base = g + abs(low) if low < 0 else g
+                with np.errstate(over="ignore"):
+                    p = base**self.beta  # theirs
                 total = float(p.sum())
-                self._cdf = np.cumsum(p) / total if total > 0 and np.isfinite(total) else None
+                if not np.isfinite(total) and float(base.max()) > 0:
+                    # past float range (a large beta: this made sampling uniform without a word), the same
+                    # distribution as exp(beta (log base - log max))
+                    with np.errstate(divide="ignore"):
+                        p = np.exp(self.beta * (np.log(base) - np.log(float(base.max()))))
+                    total = float(p.sum())
+                self._cdf = np.cumsum(p) / total if total > 0 else None
 
         def sample(self, batch_size: int, env=None):
             if self.size == 0:

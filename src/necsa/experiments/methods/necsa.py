@@ -24,7 +24,7 @@ from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.experiments.config import TrainConfig, parse_score_range
 from necsa.experiments.methods.base import Method
 from necsa.experiments.presets import get_preset
-from necsa.io import atomic_write
+from necsa.io import atomic_write, read_text
 
 if TYPE_CHECKING:
     from necsa.adapters.record import EpisodeRecord
@@ -113,7 +113,7 @@ class NecsaMethod(Method):
         if core.calibration is None or state.get("calibration_recorded"):
             return
         path = run_dir / "config.json"
-        record = json.loads(path.read_text())
+        record = json.loads(read_text(path))
         record["calibration"] = core.calibration.to_dict()
         atomic_write(path, json.dumps(record, indent=2))
         log.info("%s: auto abstraction: %s", run_dir.name, core.calibration.reason)

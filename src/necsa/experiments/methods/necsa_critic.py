@@ -41,7 +41,7 @@ import numpy as np
 
 from necsa.experiments.methods.base import Method
 from necsa.experiments.methods.emac import EMAC_DEFAULT, EMAC_TASKS, MC_GAMMA, MC_HORIZON, memory_returns
-from necsa.io import atomic_write
+from necsa.io import atomic_write, read_text
 
 if TYPE_CHECKING:
     from necsa import Necsa
@@ -332,7 +332,7 @@ class NecsaCriticMethod(Method):
         path = directory / STATS_FILE
         if not path.is_file():
             raise ValueError(f"{directory} has no {STATS_FILE}: it is not a checkpoint of a necsa-critic run")
-        bins = json.loads(path.read_text())["bins"]
+        bins = json.loads(read_text(path))["bins"]
         self.hooks.bins = {int(k): [float(x) for x in v] for k, v in bins.items()}
 
     def finish(self, run_dir: Path) -> dict[str, Any]:

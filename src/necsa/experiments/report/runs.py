@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from necsa.experiments import registry
+from necsa.io import read_text
 
 __all__ = [
     "NOT_METHOD",
@@ -132,7 +133,7 @@ def read_rows(path: Path, live: bool = False) -> list[dict[str, float]]:
     when it is the last line of a ``live`` (unfinished) run; anywhere else it is an error.
     """
     try:
-        text = path.read_text()
+        text = read_text(path)
     except (OSError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: unreadable ({e})") from None
     lines = text.split("\n")
@@ -177,7 +178,7 @@ def _recorded_config(run_dir: Path) -> dict[str, Any]:
     from necsa.experiments.config import load_config
 
     config = dataclasses.asdict(load_config(run_dir))  # checks the file, naming it when it is damaged
-    raw = json.loads((run_dir / "config.json").read_text())
+    raw = json.loads(read_text(run_dir / "config.json"))
     config["hidden_sizes"] = list(config["hidden_sizes"])
     config["necsa_core"], config["versions"] = raw.get("necsa_core"), raw.get("versions")
     return config
@@ -282,7 +283,7 @@ def check_distinct(runs: list[Run]) -> None:
 def _read_summary(path: Path) -> dict[str, Any] | None:
     """A finished run's summary.json; None when it cannot be read or is not a JSON object."""
     try:
-        summary = json.loads(path.read_text())
+        summary = json.loads(read_text(path))
     except (OSError, ValueError):
         return None
     return summary if isinstance(summary, dict) else None
