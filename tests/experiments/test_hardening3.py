@@ -298,3 +298,17 @@ def test_a_sweep_never_hands_back_a_finished_run_of_other_settings(tmp_path):
         k: v for k, v in before.items() if not k.endswith(".lock")
     }
     assert main([*base, "--steps", "300", "--learning-starts", "300"]) == 0  # the same settings: skipped
+
+
+@pytest.mark.parametrize("how", ["cli", "toml"])
+def test_a_crossed_setting_no_method_of_the_sweep_reads_is_refused(tmp_path, capsys, how):
+    if how == "cli":
+        argv = ["sweep", "--env", "InvertedPendulum-v5", "--method", "necsa", "none", "--set", "emac_k=1,3"]
+    else:
+        spec = tmp_path / "s.toml"
+        spec.write_text('env = ["InvertedPendulum-v5"]\nmethod = ["necsa"]\n[set]\nemac_alpha = [0.1, 0.5]\n')
+        argv = ["sweep", "--file", str(spec)]
+    assert main([*argv, "--dry-run", "--out", str(tmp_path / "S")]) == 2
+    err = capsys.readouterr().err
+    assert "no method of this sweep reads it (--method emac does)" in err
+    assert not (tmp_path / "S").exists()

@@ -274,6 +274,14 @@ def expand(
         check_setting_name(k, f"--set {k}")
     for k in fixed:
         check_setting_name(k, f"setting {k}", fixed=True)
+    read = {k for m in methods for k in registry.method(m).settings}
+    unread = sorted(k for k in grid if k in _METHOD_SETTINGS and k not in read)
+    if unread:  # it would be crossed for no run, silently
+        owners = {k: [m.name for m in registry.METHODS.values() if k in m.settings] for k in unread}
+        raise ValueError(
+            "; ".join(f"--set {k}: no method of this sweep reads it (--method {' or '.join(owners[k])} does)"
+                      for k in unread) + f": add the method, or drop the setting (methods: {', '.join(methods)})"
+        )  # fmt: skip
     names = sorted(grid)
     configs: dict[str, TrainConfig] = {}
     for env, algo in itertools.product(envs, algos or [None]):
