@@ -312,3 +312,34 @@ def test_a_crossed_setting_no_method_of_the_sweep_reads_is_refused(tmp_path, cap
     err = capsys.readouterr().err
     assert "no method of this sweep reads it (--method emac does)" in err
     assert not (tmp_path / "S").exists()
+
+
+def test_a_sweeps_progress_counts_each_running_runs_steps(tmp_path):
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.sweep import steps_done
+
+    config = TrainConfig(env="InvertedPendulum-v5", out=str(tmp_path / "r"))
+    assert steps_done(config) == 0  # not started
+    (tmp_path / "r").mkdir()
+    rows = "".join(f"{s},1.0,1.0,10,0,0,0,0,0,0\n" for s in range(10, 5001, 10))
+    (tmp_path / "r" / "episodes.csv").write_text("step,raw_return,revised_return,length,a,b,c,d,e,f\n" + rows)
+    assert steps_done(config) == 5000  # read from the file's end, however long it is
+    with open(tmp_path / "r" / "episodes.csv", "a") as f:
+        f.write("5010,1.0,1.")  # a row being written
+    assert steps_done(config) == 5000
+    (tmp_path / "r" / "episodes.csv").unlink()
+    os.mkfifo(tmp_path / "r" / "episodes.csv")
+    assert steps_done(config) == 0  # never waited on
+
+
+def test_a_sweeps_bar_shows_steps_while_runs_train(tmp_path):
+    argv = ["sweep", "--env", "InvertedPendulum-v5", "--method", "none", "--seeds", "0-1", "--steps", "600",
+            "--learning-starts", "600", "--eval-episodes", "1", "--out", str(tmp_path / "S")]  # fmt: skip
+    proc = run_cli(argv, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.replace("\r", "\n").strip().splitlines()
+    assert "sweep of 2" in lines[-1] and "1.20k/1.20k" in lines[-1] and "done=2" in lines[-1], lines[-1]
+    import re
+
+    shown = [m.group(1) for line in lines if (m := re.search(r"\| *([0-9.]+k?)/1\.20k", line))]
+    assert any(v not in ("0", "1.20k") for v in shown), shown  # it moved while the runs trained

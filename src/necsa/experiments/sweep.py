@@ -369,6 +369,25 @@ def run_one(config: TrainConfig) -> str:
         return "busy"
 
 
+def steps_done(config: TrainConfig) -> int:
+    """How far a run has got: the step (DrQ-v2: frame) of the last episode in its ``episodes.csv``, read
+    from the file's end; 0 before its first episode (or where the file cannot be read)."""
+    path = config.run_dir / "episodes.csv"
+    try:
+        with open_regular(path, "rb") as f:
+            start = max(0, f.seek(0, os.SEEK_END) - 4096)
+            f.seek(start)
+            lines = f.read().split(b"\n")
+    except (OSError, ValueError):
+        return 0
+    # the last piece is a row still being written (or empty); the first, read from mid-file, may be cut
+    for line in reversed(lines[1:-1]):
+        head = line.split(b",", 1)[0]
+        if head.isdigit():
+            return int(head)
+    return 0
+
+
 def _config_json(config: TrainConfig) -> str:
     d = dataclasses.asdict(config)
     d["out"] = str(Path(config.out).resolve())
@@ -434,18 +453,31 @@ def run_sweep(
             status[c.out] = "skipped"
         else:
             todo.append(c)
-    bar = tqdm(total=len(configs), initial=len(status), disable=not progress, unit="run", desc="sweep")
-
-    shown: list = [None]
+    # the bar counts env steps (DrQ-v2: frames) over every run, from each running run's own log, so that it
+    # moves while the first runs train; the postfix counts runs
+    total = sum(c.steps for c in configs)
+    bar = tqdm(total=total, disable=not progress, unit="step", unit_scale=True, desc=f"sweep of {len(configs)}",
+               dynamic_ncols=True)  # fmt: skip
+    shown: list = [None, 0.0]
 
     def show(running: int) -> None:
-        """Update the bar's counts when they change (a log file gets a line per change, not per poll)."""
+        """Update the bar: its steps every 2 s at most, its counts of runs when they change (a log file
+        gets a line per change, not per poll)."""
         done = sum(s in ("finished", "skipped") for s in status.values())
         busy = sum(s == "busy" for s in status.values())  # locked by another process: not a failure
         failed = sum(s == "failed" for s in status.values())
-        if (running, done, busy, failed) != shown[0]:
-            shown[0] = (running, done, busy, failed)
+        counts = (running, done, busy, failed)
+        now = time.monotonic()
+        if counts == shown[0] and now - shown[1] < 2.0:
+            return
+        shown[1] = now
+        steps = sum(c.steps if status.get(c.out) in ("finished", "skipped") else steps_done(c) for c in configs)
+        bar.n = min(steps, total)
+        if counts != shown[0]:
+            shown[0] = counts
             bar.set_postfix(running=running, done=done, **({"busy": busy} if busy else {}), failed=failed)
+        else:
+            bar.refresh()
 
     show(0)
     try:
@@ -454,6 +486,8 @@ def run_sweep(
         else:
             _run_ray(todo, workers, ray_address, status, bar, show)
     finally:
+        shown[0] = None  # the last counts and steps, whatever changed last
+        show(0)
         bar.close()
     return SweepResult({c.out: status.get(c.out, "not run") for c in configs})
 
@@ -483,7 +517,6 @@ def _run_local(todo, workers, status, bar, show) -> None:
                 if proc.returncode not in (0, 3) and not (c.run_dir / "error.txt").exists():
                     why = f"the run's process exited with code {proc.returncode}; see log.txt\n"
                     atomic_write(c.run_dir / "error.txt", why)
-                bar.update(1)
     finally:
         for proc in running:  # interrupted: stop the runs; they resume from their checkpoints
             proc.terminate()
@@ -525,7 +558,6 @@ def _run_ray(todo, workers, address, status, bar, show) -> None:
             except Exception as e:  # the worker died (out of memory, node lost)
                 status[c.out] = "failed"
                 atomic_write(c.run_dir / "error.txt", f"Ray task failed: {e}\n")
-            bar.update(1)
 
 
 def _worker_main(argv: list[str]) -> int:
