@@ -343,3 +343,35 @@ def test_a_sweeps_bar_shows_steps_while_runs_train(tmp_path):
 
     shown = [m.group(1) for line in lines if (m := re.search(r"\| *([0-9.]+k?)/1\.20k", line))]
     assert any(v not in ("0", "1.20k") for v in shown), shown  # it moved while the runs trained
+
+
+# ----------------------------------------------------------------------------------------- reports
+RECORDS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "runs" / "episodic"
+
+
+def some_runs(*tasks: str) -> list[Path]:
+    return [RECORDS / f"{t}-{kind}-{s}" for t in tasks for kind in ("emac-ddpg", "ddpg-learning_rate=0.001")
+            for s in (0, 1)]  # fmt: skip
+
+
+def test_a_report_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    import necsa.experiments.report as report
+
+    out = tmp_path / "O"
+    report.write_report(some_runs("Hopper-v5", "Walker2d-v5"), out, reps=50)
+    before = tree(out)
+    assert "curves_Walker2d-v5.png" in before and "report.md" in before
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(report, "plot_ablations", full_disk)  # after the curves and aggregates were drawn
+    with pytest.raises(OSError):
+        report.write_report(some_runs("Hopper-v5"), out, reps=50)
+    assert tree(out) == before and not list(out.glob(".report-*"))
+    monkeypatch.undo()
+    report.write_report(some_runs("Hopper-v5"), out, reps=50)  # one task now: the other's figures go
+    after = tree(out)
+    assert "curves_Walker2d-v5.png" not in after and "curves_Hopper-v5.png" in after
+    listed = __import__("json").loads((out / "report.json").read_text())["figures"]
+    assert sorted(k for k in after if k.endswith(".png")) == sorted(listed)

@@ -7,8 +7,11 @@ The package: ``runs`` (which directories are runs, and how runs are grouped into
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -45,7 +48,7 @@ from necsa.experiments.report.statistics import (
     wider_task_sets,
 )
 from necsa.experiments.report.tables import aggregates_markdown, diagnostics_table, markdown_table, pm
-from necsa.io import atomic_write
+from necsa.io import atomic_write, read_text
 
 __all__ = [
     "DIAGNOSTICS",
@@ -139,9 +142,40 @@ def write_report(
     compare = comparisons(runs, against)  # a bad --against fails before anything is written
     if not isinstance(root, str | os.PathLike):
         root = _describe_roots(root)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    at = list(at)
+    final = Path(out)
+    final.mkdir(parents=True, exist_ok=True)
+    out = Path(tempfile.mkdtemp(prefix=".report-", dir=final))  # the whole report first, then moved in
+    try:
+        report = _write_report(runs, root, compare, out, list(at), normalize, reps, include_unfinished, against)
+        _publish(out, final)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    return report
+
+
+def _publish(stage: Path, out: Path) -> None:
+    """Move a report written whole into ``stage`` into ``out``: each file by a rename (no space needed,
+    so a full disk stops the report before any file of ``out`` changes); the previous report's figures
+    that this one does not make are removed, so ``out`` never holds two reports' figures."""
+    new = {p.name for p in stage.iterdir()}
+    for name in new:
+        target = out / name
+        if target.is_dir() and not target.is_symlink():
+            raise ValueError(f"{target} is a directory: remove it or give --out another directory (nothing written)")
+    old: list[str] = []
+    if (out / "report.json").is_file():
+        with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+            old = [f for f in json.loads(read_text(out / "report.json"))["figures"] if isinstance(f, str)]
+    for name in sorted(new - {"report.md", "report.json"}) + ["report.json", "report.md"]:
+        os.replace(stage / name, out / name)
+    for name in set(old) - new:  # only the plain file names the previous report.json listed, its figures
+        if "/" not in name and name.endswith(".png") and (out / name).is_file():
+            (out / name).unlink()
+
+
+def _write_report(runs, root, compare, out: Path, at: list[int], normalize: str, reps: int,
+                  include_unfinished: bool, against: str | None) -> dict[str, Any]:  # fmt: skip
+    """:func:`write_report`'s work, every file into ``out`` (a staging directory)."""
     cells = summarize(runs, at)
     figures = plot_curves(runs, out, reps=reps)
     title = comparison_title(runs, against)
