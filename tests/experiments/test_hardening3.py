@@ -375,3 +375,11 @@ def test_a_report_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
     assert "curves_Walker2d-v5.png" not in after and "curves_Hopper-v5.png" in after
     listed = __import__("json").loads((out / "report.json").read_text())["figures"]
     assert sorted(k for k in after if k.endswith(".png")) == sorted(listed)
+
+
+def test_a_runs_config_holds_no_path_of_the_machine_that_wrote_it(finished_run):
+    import json
+
+    record = json.loads((finished_run / "config.json").read_text())
+    assert record["out"] == "r0"  # the run directory's own name
+    assert str(finished_run.parent) not in (finished_run / "config.json").read_text()

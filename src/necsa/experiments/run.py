@@ -350,6 +350,7 @@ class Run:
         run_dir.mkdir(parents=True, exist_ok=True)
         if checkpoint is None:
             record = dataclasses.asdict(config)
+            record["out"] = run_dir.name  # the directory's own name: no path of the machine that wrote it
             record["necsa_core"] = None
             record.update(self.method.record())
             record["versions"] = _versions()
