@@ -320,3 +320,11 @@ def test_a_core_that_revises_nothing_samples_as_sb3s_buffer(revision, n_steps):
                 continue
             assert a.dtype == b.dtype and a.device == b.device
             torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_a_vector_reward_is_refused_by_name_before_the_buffer_changes():
+    buf = NecsaReplayBuffer(30, obs_space, act_space, "cpu", n_envs=2, necsa=make_core())
+    o, a = np.zeros((2, OBS), np.float32), np.zeros((2, ACT), np.float32)
+    with pytest.raises(ValueError, match="one scalar reward per env"):
+        buf.add(o, o, a, np.zeros((2, 3), np.float32), np.array([False, False]), [{}, {}])
+    assert buf.pos == 0 and buf.n_adds == 0

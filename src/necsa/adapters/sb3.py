@@ -140,6 +140,11 @@ class NecsaReplayBuffer(ReplayBuffer):
 
     # --------------------------------------------------------------------------- SB3 hooks
     def add(self, obs, next_obs, action, reward, done, infos) -> None:
+        if np.size(reward) != self.n_envs:  # SB3 stores one scalar reward per env: (buffer_size, n_envs)
+            raise ValueError(
+                f"NECSA's SB3 buffer takes one scalar reward per env ({self.n_envs}), got shape {np.shape(reward)}: "
+                "SB3's buffers hold no vector rewards (the Tianshou buffers revise them per component)"
+            )
         pos = self.pos
         if self.mode == "hidden":  # the vectors of open-episode steps this add would overwrite, first
             self._take_hidden(np.flatnonzero(self._ep_len - self._ep_taken >= self._obs_life))
