@@ -383,3 +383,26 @@ def test_a_runs_config_holds_no_path_of_the_machine_that_wrote_it(finished_run):
     record = json.loads((finished_run / "config.json").read_text())
     assert record["out"] == "r0"  # the run directory's own name
     assert str(finished_run.parent) not in (finished_run / "config.json").read_text()
+
+
+# ----------------------------------------------------------------------------------------- one-line errors
+def test_an_episodic_buffer_empty_at_the_first_update_says_what_to_raise(tmp_path):
+    proc = run_cli(["train", "--env", "Pendulum-v1", "--method", "gem", "--steps", "300", "--learning-starts", "1",
+                    "--quiet", "--out", str(tmp_path / "g")], tmp_path)  # fmt: skip
+    assert_refused(proc, "GEM with no finished episode")
+    assert "raise --learning-starts" in proc.stderr and "high <= 0" not in proc.stderr
+
+
+def test_seeds_with_no_common_evaluation_step_are_named():
+    import numpy as np
+
+    from necsa.experiments.report.runs import Run
+    from necsa.experiments.report.statistics import summarize
+
+    cfg = {"env": "InvertedPendulum-v5", "method": "none", "algo": "td3", "seed": 0}
+    runs = [Run(Path("a"), dict(cfg), np.array([1000, 2000, 3000]), np.ones(3), 0.0, True),
+            Run(Path("b"), dict(cfg, seed=1), np.array([700, 1400]), np.ones(2), 0.0, False)]  # fmt: skip
+    for r in runs:
+        r.label = "TD3"
+    with pytest.raises(ValueError, match=r"share no evaluation step.*a \(1000\.\.\), b \(700\.\.\)"):
+        summarize(runs)

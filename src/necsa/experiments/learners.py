@@ -149,6 +149,14 @@ class WholeEpisodeReplayBuffer(ReplayBuffer):
     def rewards_of(steps: list[tuple[np.ndarray, ...]]) -> np.ndarray:
         return np.array([float(np.asarray(s[3]).reshape(-1)[0]) for s in steps])
 
+    def sample(self, batch_size: int, env=None):
+        if self.size == 0:  # SB3's own message would be numpy's "high <= 0"
+            raise ValueError(
+                "the method's buffer holds finished episodes only and none has ended by the first update: "
+                "raise --learning-starts above the task's episode length"
+            )
+        return super().sample(batch_size, env=env)
+
     def _get_samples(self, batch_inds, env=None):
         self.last_batch = np.asarray(batch_inds)
         return super()._get_samples(batch_inds, env=env)

@@ -113,6 +113,12 @@ def summarize(runs: list[Run], at: list[int] = ()) -> list[Cell]:
     cells = []
     for (env, method), group in by_method(runs).items():
         steps, curves = common_curves(group)
+        if not steps.size:  # (numpy's message: "attempt to get argmax of an empty sequence")
+            raise ValueError(
+                f"the runs of {method} on {env} share no evaluation step, so their curves cannot be averaged: "
+                + ", ".join(f"{r.path.name} ({r.steps[0] if r.steps.size else '-'}..)" for r in group)
+                + " (give them one --eval-every, or leave out the unfinished one)"
+            )
         k = int(np.argmax(curves.mean(axis=0)))
         cells.append(
             Cell(
