@@ -406,3 +406,14 @@ def test_seeds_with_no_common_evaluation_step_are_named():
         r.label = "TD3"
     with pytest.raises(ValueError, match=r"share no evaluation step.*a \(1000\.\.\), b \(700\.\.\)"):
         summarize(runs)
+
+
+def test_a_file_at_a_runs_path_stops_the_sweep_before_any_run_starts(tmp_path):
+    out = tmp_path / "S"
+    out.mkdir()
+    (out / "InvertedPendulum-v5-td3-1").write_text("not a run\n")
+    proc = run_cli(["sweep", "--env", "InvertedPendulum-v5", "--method", "none", "--seeds", "0-1", "--steps", "200",
+                    "--learning-starts", "200", "--workers", "2", "--quiet", "--out", str(out)], tmp_path)  # fmt: skip
+    assert_refused(proc, "a file at a run's path")
+    assert "is a file, not a run directory" in proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["InvertedPendulum-v5-td3-1"]  # no run began

@@ -448,7 +448,10 @@ def run_sweep(
     configs = [dataclasses.replace(c, quiet=True, threads=c.threads or 1) for c in configs]
     status: dict[str, str] = {}
     todo = []
-    for c in configs:  # every finished run is checked before any run starts
+    for c in configs:  # every run's path and every finished run is checked before any run starts
+        if c.run_dir.exists() and not c.run_dir.is_dir():
+            raise ValueError(f"{c.run_dir} is a file, not a run directory: remove it or give the sweep another "
+                             "--out (nothing was run)")  # fmt: skip
         if finished_as_asked(c):
             status[c.out] = "skipped"
         else:
