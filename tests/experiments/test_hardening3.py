@@ -417,3 +417,32 @@ def test_a_file_at_a_runs_path_stops_the_sweep_before_any_run_starts(tmp_path):
     assert_refused(proc, "a file at a run's path")
     assert "is a file, not a run directory" in proc.stderr
     assert sorted(p.name for p in out.iterdir()) == ["InvertedPendulum-v5-td3-1"]  # no run began
+
+
+@pytest.mark.parametrize("edit", ["swapped", "nan", "equal"])
+def test_a_saved_auto_abstraction_with_impossible_grid_bounds_is_refused(tmp_path, edit):
+    import json
+
+    import numpy as np
+
+    from necsa import Necsa
+
+    rng = np.random.default_rng(0)
+    core = Necsa(-np.ones(6), np.ones(6), grid=4, order=2, projection_dim="auto", calibration_steps=200, seed=1)
+    while core.calibrating:
+        core.process(rng.uniform(-1, 1, (50, 6)), rng.normal(size=50))
+    if core.calibration.choice.dim is None:
+        pytest.skip("this calibration kept the raw grid: no chosen bounds to damage")
+    core.save(tmp_path / "core.npz")
+    with np.load(tmp_path / "core.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"]))
+    chosen = meta["calibration"]["candidates"][meta["calibration"]["chosen"]]
+    lo, hi = chosen["low"], chosen["high"]
+    chosen["low"], chosen["high"] = {"swapped": (hi, lo), "nan": ([float("nan")] * len(lo), hi),
+                                     "equal": (lo, lo)}[edit]  # fmt: skip
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "bad.npz", **arrays)
+    Necsa.load(tmp_path / "core.npz")  # the file as saved loads
+    with pytest.raises(ValueError, match="grid bounds"):
+        Necsa.load(tmp_path / "bad.npz")

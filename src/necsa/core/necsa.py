@@ -697,6 +697,13 @@ class Necsa:
                 proj = arrays.get("projection")
                 if (choice.dim is None) != (proj is None) or (proj is not None and proj.shape != (c.dim, choice.dim)):
                     raise ValueError("the projection matrix does not fit the calibration's choice")
+                if choice.dim is not None:  # the chosen projection's grid bounds, as the constructor checks its own
+                    lo = np.asarray(choice.low, dtype=np.float64)
+                    hi = np.asarray(choice.high, dtype=np.float64)
+                    if lo.shape != (choice.dim,) or hi.shape != lo.shape:
+                        raise ValueError(f"the chosen grid bounds do not have {choice.dim} dimensions")
+                    if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo < hi).all()):
+                        raise ValueError("the chosen grid bounds are not finite with low < high in every dimension")
                 low, high = np.asarray(c.low), np.asarray(c.high)
                 if choice.dim is None:
                     abstraction = GridAbstraction(low, high, c.grid)
