@@ -141,7 +141,9 @@ def test_atari_scores_are_normalised_from_the_published_random_score():
     runs = [_run("ALE/Qbert-v5", s, necsa, [400.0, 500.0, 600.0], random_return=0.5)
             for s in range(3) for necsa in (True, False)]  # fmt: skip
     scores, tasks, refs = normalized_scores(runs, normalize="runs")
-    assert refs["ALE/Qbert-v5"] == {"random": 163.9, "reference": 500.0}
+    assert refs["ALE/Qbert-v5"] == {"random": 163.9, "reference": 500.0,
+                                    "baselines": {"NECSA-TD3": "TD3", "TD3": "TD3"},
+                                    "references": {"NECSA-TD3": 500.0, "TD3": 500.0}}  # fmt: skip
     assert np.allclose(scores["TD3"], 1.0)  # (the helper labels the runs as TD3)
 
 
@@ -255,3 +257,30 @@ def test_iqm_over_steps_is_the_iqm_of_the_normalised_returns_at_each_step(tmp_pa
     assert iqm_over_steps(curves, reps=200) == got  # reproducible
     (path,) = plot_iqm_over_steps(got, tasks, tmp_path, "iqm_over_steps")
     assert path.is_file() and path.stat().st_size > 0
+
+
+def test_runs_normalisation_scales_each_method_by_its_own_backbone():
+    """Red-team D49: the reference was the mean of every plain run of a task, of any backbone (TD3 shown at
+    0.763 and DDPG at 1.237 of "their baseline"), and a gap between backbones could drop the task as noise."""
+
+    def run(method: str, algo: str, seed: int, final: float) -> Run:
+        label = {("none", "td3"): "TD3", ("none", "ddpg"): "DDPG", ("necsa", "td3"): "NECSA-TD3",
+                 ("emac", "ddpg"): "EMAC-DDPG"}[(method, algo)]  # fmt: skip
+        config = {"env": "Hopper-v5", "seed": seed, "method": method, "algo": algo}
+        return Run(Path(f"{label}-{seed}"), config, np.array([1000, 2000, 3000]), np.full(3, final), 0.0, True, label)
+
+    runs = []
+    for s, noise in enumerate([-1.0, 0.0, 1.0]):
+        runs += [run("none", "td3", s, 10.0 + noise), run("none", "ddpg", s, 200.0 + noise),
+                 run("necsa", "td3", s, 20.0 + noise), run("emac", "ddpg", s, 400.0 + noise)]  # fmt: skip
+    scores, tasks, refs = normalized_scores(runs, "runs")
+    assert tasks == ["Hopper-v5"]
+    assert refs["Hopper-v5"]["baselines"] == {"DDPG": "DDPG", "EMAC-DDPG": "DDPG", "NECSA-TD3": "TD3", "TD3": "TD3"}
+    assert refs["Hopper-v5"]["references"]["EMAC-DDPG"] == pytest.approx(200.0)
+    np.testing.assert_allclose(scores["TD3"].mean(), 1.0)
+    np.testing.assert_allclose(scores["DDPG"].mean(), 1.0)
+    np.testing.assert_allclose(scores["NECSA-TD3"].mean(), 2.0)
+    np.testing.assert_allclose(scores["EMAC-DDPG"].mean(), 2.0)
+    alone = [r for r in runs if r.label != "DDPG"]  # EMAC-DDPG's backbone has no runs: no scale for it
+    _, tasks, refs = normalized_scores(alone, "runs")
+    assert tasks == [] and "no baseline runs of the backbone of EMAC-DDPG" in refs["Hopper-v5"]["skipped"]

@@ -12,8 +12,10 @@ Per task and method, over seeds (std with ddof=1, 0 for one seed):
 Aggregates use rliable (stratified bootstrap, 95% intervals) on the normalised final returns:
 ``(score - random) / (reference - random)``; ``random`` is the mean return of the uniformly random
 episodes at the start of the runs (the ``learning_starts`` phase, ``episodes.csv``) and
-``reference`` is TD3 at 1M steps from ``shared/ANCHORS.md`` (``normalize="anchors"``) or the
-backbone's own mean final return in these runs (``normalize="runs"``).
+``reference`` is TD3 at 1M steps from the anchors (``normalize="anchors"``) or, per method, its own
+backbone's mean final return in these runs (``normalize="runs"``: the plain runs of the same backbone
+and settings; a task is left out, saying why, where a method has none, or where a baseline's mean
+beats the random return by less than ``NOISE_MARGIN`` standard errors of that mean).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from necsa.experiments.envs import is_atari
-from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, task_name
+from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, comparisons, task_name
 
 __all__ = [
     "TD3_REFERENCE",
@@ -178,26 +180,50 @@ SCORES = {"final": Run.final, "auc": lambda r: float(r.returns.mean())}  # what 
 
 
 def _reference(runs: list[Run], env: str, normalize: str) -> dict[str, Any]:
-    """A task's scale: ``{"random", "reference"}``, or ``{"skipped": why}`` where it has none."""
+    """A task's scale: ``{"random", "reference"}``, or ``{"skipped": why}`` where it has none.
+
+    ``normalize="runs"``: each method is scaled by its own backbone's runs (the ``none`` runs whose label
+    :func:`~necsa.experiments.report.runs.comparisons` pairs it with: the same backbone and settings), so
+    the scale adds ``"baselines"`` (method -> the baseline label used) and ``"references"`` (method ->
+    that baseline's mean final return); ``"reference"`` is the first baseline's, for display.
+    """
     # Atari runs log lives with clipped rewards, not game scores: their zero is the published random score
     rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
     random = ATARI_RANDOM.get(task_name(env), 0.0) if is_atari(env) else float(np.mean(rnd)) if rnd else 0.0
     if normalize == "anchors":
         ref = TD3_REFERENCE.get(task_name(env))
-        why = "no TD3 reference return (use --normalize runs)"
-    else:
-        base = [r.final() for r in runs if r.env == env and r.config["method"] == "none"]
-        ref = float(np.mean(base)) if base else None
-        why = "no baseline (--method none) runs"
-    if ref is not None and ref <= random:  # (score - random) / (ref - random) would flip sign
-        ref, why = None, f"the reference return {ref:.4g} is not above the random return {random:.4g}"
-    elif ref is not None and normalize == "runs" and len(base) > 1:
-        margin, se = ref - random, float(np.std(base, ddof=1) / np.sqrt(len(base)))
-        if margin < NOISE_MARGIN * se:  # dividing by a margin the seeds cannot tell from zero: noise scaled up
-            ref, why = None, (f"the baseline's mean final return {ref:.4g} is within {NOISE_MARGIN} standard "
-                              f"errors ({se:.3g}) of the random return {random:.4g}: no scale to normalise "
-                              "by (use --normalize anchors, or more seeds)")  # fmt: skip
-    return {"skipped": why} if ref is None else {"random": random, "reference": ref}
+        if ref is None:
+            return {"skipped": "no TD3 reference return (use --normalize runs)"}
+        if ref <= random:  # (score - random) / (ref - random) would flip sign
+            return {"skipped": f"the reference return {ref:.4g} is not above the random return {random:.4g}"}
+        return {"random": random, "reference": ref}
+    here = [r for r in runs if r.env == env]
+    labels = sorted({r.label for r in here})
+    plain = {r.label for r in here if r.config["method"] == "none"}
+    if not plain:
+        return {"skipped": "no baseline (--method none) runs"}
+    paired = comparisons(here)
+    baselines = {m: m if m in plain else paired.get(m) for m in labels}
+    lacking = [m for m, b in baselines.items() if b is None]
+    if lacking:
+        return {"skipped": f"no baseline runs of the backbone of {', '.join(lacking)} (--normalize runs scales each "
+                           "method by its own backbone's runs; use --normalize anchors)"}  # fmt: skip
+    references = {}
+    for b in sorted(set(baselines.values())):
+        base = [r.final() for r in here if r.label == b]
+        ref = float(np.mean(base))
+        if ref <= random:
+            return {"skipped": f"the reference return {ref:.4g} ({b}) is not above the random return {random:.4g}"}
+        if len(base) > 1:
+            se = float(np.std(base, ddof=1) / np.sqrt(len(base)))
+            if ref - random < NOISE_MARGIN * se:  # a margin the seeds cannot tell from zero: noise scaled up
+                return {"skipped": f"the baseline's ({b}) mean final return {ref:.4g} is within {NOISE_MARGIN} "
+                                   f"standard errors ({se:.3g}) of the random return {random:.4g}: no scale to "
+                                   "normalise by (use --normalize anchors, or more seeds)"}  # fmt: skip
+        references[b] = ref
+    first = sorted(references)[0]
+    return {"random": random, "reference": references[first], "baselines": baselines,
+            "references": {m: references[b] for m, b in baselines.items()}}  # fmt: skip
 
 
 def normalized_scores(
@@ -237,7 +263,7 @@ def normalized_scores(
         return {}, [], refs
     scores = {}
     for m in methods:
-        cols = [_normalise(np.array([SCORES[score](r) for r in g]), refs[e]) for e, g in _chosen(groups, m, tasks)]
+        cols = [_normalise(np.array([SCORES[score](r) for r in g]), refs[e], m) for e, g in _chosen(groups, m, tasks)]
         scores[m] = np.stack(cols, axis=1)
     return scores, tasks, refs
 
@@ -248,8 +274,9 @@ def _chosen(groups: dict[tuple[str, str], list[Run]], method: str, tasks: Sequen
     return [(e, groups[(e, method)][:n]) for e in tasks]
 
 
-def _normalise(x: np.ndarray, ref: dict[str, Any]) -> np.ndarray:
-    return (x - ref["random"]) / (ref["reference"] - ref["random"])
+def _normalise(x: np.ndarray, ref: dict[str, Any], method: str) -> np.ndarray:
+    reference = ref.get("references", {}).get(method, ref["reference"])  # runs: the method's own backbone's
+    return (x - ref["random"]) / (reference - ref["random"])
 
 
 def wider_task_sets(runs: list[Run], normalize: str = "anchors") -> list[list[str]]:
@@ -283,7 +310,7 @@ def normalized_curves(runs: list[Run], tasks: Sequence[str], refs: dict) -> dict
         steps, _ = common_curves([r for _, g in chosen for r in g])
         if not steps.size:
             continue
-        cols = [_normalise(np.stack([r.returns[np.isin(r.steps, steps)] for r in g]), refs[e]) for e, g in chosen]
+        cols = [_normalise(np.stack([r.returns[np.isin(r.steps, steps)] for r in g]), refs[e], m) for e, g in chosen]
         out[m] = (steps, np.stack(cols, axis=1))
     return out
 
