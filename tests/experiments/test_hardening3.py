@@ -446,3 +446,38 @@ def test_a_saved_auto_abstraction_with_impossible_grid_bounds_is_refused(tmp_pat
     Necsa.load(tmp_path / "core.npz")  # the file as saved loads
     with pytest.raises(ValueError, match="grid bounds"):
         Necsa.load(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize(("key", "value"), [("order", 3), ("grid", 8), ("low", "wide"), ("projection_dim", 2)])
+def test_a_saved_core_whose_cell_settings_were_edited_is_refused(tmp_path, key, value):
+    """Red-team D63: a core file whose order, grid, bounds or projection were edited loaded, and its stored
+    keys then missed (hits 0) or hit the wrong cells, with no word. The file holds a fingerprint of the
+    keys its settings make; ``epsilon`` may still differ (a setting of the revision, not of the cells)."""
+    import json
+
+    import numpy as np
+
+    from necsa import Necsa
+
+    rng = np.random.default_rng(0)
+    core = Necsa(-np.ones(3), np.ones(3), grid=4, order=2, epsilon=0.5)
+    for _ in range(5):
+        core.process(rng.uniform(-1, 1, (30, 3)), rng.normal(size=30))
+    core.save(tmp_path / "core.npz")
+    with np.load(tmp_path / "core.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"]))
+    ok = dict(meta, config=dict(meta["config"], epsilon=2.0))
+    np.savez(tmp_path / "eps.npz", **dict(arrays, meta=np.array(json.dumps(ok))))
+    assert Necsa.load(tmp_path / "eps.npz").epsilon == 2.0
+    cfg = dict(meta["config"])
+    if value == "wide":
+        cfg["low"], cfg["high"] = [-100.0] * 3, [100.0] * 3
+    else:
+        cfg[key] = value
+    edited = dict(arrays, meta=np.array(json.dumps(dict(meta, config=cfg))))
+    if key == "projection_dim":
+        edited["projection"] = np.random.default_rng(1).standard_normal((3, 2))
+    np.savez(tmp_path / "bad.npz", **edited)
+    with pytest.raises(ValueError, match="do not make the keys it was saved with"):
+        Necsa.load(tmp_path / "bad.npz")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import hashlib
 import io
 import json
 import math
@@ -652,6 +653,7 @@ class Necsa:
         if self.abstraction.projection is not None:
             arrays["projection"] = self.abstraction.projection
         meta["calibration"] = None if self.calibration is None else self.calibration.to_dict()
+        meta["fingerprint"] = self._fingerprint()
         if self._calibration_data is not None:  # an auto abstraction still calibrating: its episodes so far
             data = self._calibration_data
             d = self.dim
@@ -684,8 +686,26 @@ class Necsa:
             raise ValueError(f"{path}: {e}") from None
         if auto:
             core._restore_calibration(meta, arrays, path)
+        if meta.get("fingerprint") is not None and meta["fingerprint"] != core._fingerprint():
+            raise ValueError(
+                f"{path}: its settings that decide the cells (bounds, grid, order, projection) do not make the keys "
+                "it was saved with: the file was edited or is damaged (files saved before fingerprints load unchecked)"
+            )
         core.memory = _memory_from(meta, arrays, path, core.config)
         return core
+
+    def _fingerprint(self) -> str:
+        """A digest of what decides the cells and pattern keys (bounds, grid, order, projection and its
+        rule and seed, the projection matrix, an auto abstraction's choice): saved with the memory, it ties
+        the stored keys to the settings that made them."""
+        c = self.config.to_dict()
+        cells = {k: c[k] for k in ("low", "high", "grid", "order", "projection_dim", "projection_rule", "seed")}
+        h = hashlib.sha256(json.dumps(cells, sort_keys=True).encode())
+        if self.abstraction.projection is not None:
+            h.update(np.ascontiguousarray(self.abstraction.projection, dtype="<f8").tobytes())
+        if self.calibration is not None:
+            h.update(json.dumps(self.calibration.choice.to_dict(), sort_keys=True).encode())
+        return h.hexdigest()[:32]
 
     def _restore_calibration(self, meta: dict, arrays: dict, path) -> None:
         """The ``auto`` abstraction's state from a saved file: its choice, or the episodes kept so far."""
