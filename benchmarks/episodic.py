@@ -339,15 +339,9 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
         for name in names:
             kw = dict(learning_starts=0, buffer_size=max(sizes), seed=0, verbose=0)
             arch = dict(net_arch=[256, 256])
-            if name == "EMAC-DDPG":
-                method = EmacMethod(TrainConfig(env="Hopper-v5", method="emac").resolved(), env)
-                cls, bkw = method.sb3_buffer()
-                model = HookedDDPG("MlpPolicy", env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
-                                   hooks=method.learner_hooks(), learning_rate=1e-3, batch_size=256,
-                                   policy_kwargs=arch, **kw)  # fmt: skip
-                method.attach(model)
-            elif name == "NECSA-critic-DDPG":
-                method = NecsaCriticMethod(TrainConfig(env="Hopper-v5", method="necsa-critic").resolved(), env)
+            if name in ("EMAC-DDPG", "NECSA-critic-DDPG"):  # a memory in the critic's loss, on EMAC's DDPG
+                kind = EmacMethod if name == "EMAC-DDPG" else NecsaCriticMethod
+                method = kind(TrainConfig(env="Hopper-v5", method=kind.name).resolved(), env)
                 cls, bkw = method.sb3_buffer()
                 model = HookedDDPG("MlpPolicy", env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
                                    hooks=method.learner_hooks(), learning_rate=1e-3, batch_size=256,
