@@ -113,7 +113,7 @@ def write_summary(out: Path, report: Path) -> None:
         t = next((t for t in rep["table"] if t["env"] == ENV and t["method"] == method), None)
         if t is not None:  # necsa report's max of the seed-averaged curve (the paper's rule), mean over it
             row["max_of_mean_curve"] = {"mean": t["max"]["mean"], "step": t["max"]["step"]}
-            row["mean_over_curve"] = {"mean": t["auc"]["mean"], "std": t["auc"]["std"]}
+            row["mean_over_curve"] = {"mean": t["auc"]["mean"], "std": t["auc"]["std"] if t["auc"]["n"] > 1 else None}
         summary["methods"][method] = row
     poi = {"final": rep["aggregates"].get("probability_of_improvement", {}),
            "mean_over_curve": rep["aggregates_mean_over_curve"].get("probability_of_improvement", {})}  # fmt: skip
@@ -137,16 +137,16 @@ def write_summary(out: Path, report: Path) -> None:
         cells = [_pm(row[f"{b // 1000}k"]) for b in BUDGETS]
         if "max_of_mean_curve" in row:
             m, c = row["max_of_mean_curve"], row["mean_over_curve"]
-            cells += [f"{m['mean']:.0f} ({m['step'] // 1000}k)", f"{c['mean']:.0f} +- {c['std']:.0f}"]
+            cells += [f"{m['mean']:.0f} ({m['step'] // 1000}k)", _pm(c)]
         else:
             cells += ["", ""]
         md.append(f"| {method} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
     md += ["", "The verdict (fixed before the runs): P(X > TD3) with its 95% CI,"]
     for kind, title in (("final", "final return (last 3 evaluations)"), ("mean_over_curve", "mean over the curve")):
         for pair, v in poi[kind].items():
-            ci = v.get("ci") if isinstance(v, dict) else None
-            value = v.get("p", v.get("value")) if isinstance(v, dict) else v
-            md.append(f"- {title}: {pair}: {_fmt(value)}" + (f" [{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else ""))
+            ci = v.get("ci") if v.get("runs_per_task", 2) > 1 else None  # one run per task: no interval
+            none = f" ({v.get('runs_per_task')} run per task: no interval; the verdict waits for seeds 0-4)"
+            md.append(f"- {title}: {pair}: {_fmt(v['p'])}" + (f" [{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else none))
     for method, rows in summary["necsa_per_fifth"].items():
         md += ["", f"{method}: what the memory did per fifth of the learning steps (mean over {rows[0]['seeds']} "
                "seeds; episodes weighted by length)", "",
