@@ -45,7 +45,7 @@ from pathlib import Path
 from _runner import necsa  # benchmarks/_runner.py (the script's folder is on sys.path)
 
 GAMES = ["Qbert", "MsPacman"]
-# Data-efficient Rainbow at 100k agent steps, van Hasselt et al. 2019, Table 1 (shared/ANCHORS.md); the random
+# Data-efficient Rainbow at 100k agent steps, van Hasselt et al. 2019, Table 1 (docs/ANCHORS.md); the random
 # scores are the report's (necsa.experiments.report.statistics.ATARI_RANDOM)
 DE_RAINBOW_100K = {"Qbert": 1152.9, "MsPacman": 1203.8, "Alien": 739.9, "Breakout": 1.9}
 DIAGNOSTICS = [

@@ -20,7 +20,7 @@ check uses ``benchmarks/results/runs/dmc_check``): running again skips finished 
 rest. On this project's 2-core CPU machine an update of batch 256 takes 2.5-5 s, so DrQ-v2 runs at
 about 1 frame per second once learning starts: the full benchmark needs a GPU (``--device cuda``,
 ``--workers`` as many runs as fit on it). The published DrQ-v2 curve reaches about 987 on
-cartpole-balance at 100k frames (shared/ANCHORS.md).
+cartpole-balance at 100k frames (docs/ANCHORS.md).
 """
 
 from __future__ import annotations

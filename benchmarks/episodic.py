@@ -60,7 +60,7 @@ ARMS = {
     "emac10k": dict(tasks=["Hopper-v5"], args=["--method", "emac", "--set", "learning_starts=10000"]),
     "gem": dict(tasks=TASKS, args=["--method", "gem"]),
 }
-# the NECSA paper's MuJoCo table (its budget, 5 seeds; shared/ANCHORS.md): DDPG, TD3, EMAC, GEM, NECSA
+# the NECSA paper's MuJoCo table (its budget, 5 seeds; docs/ANCHORS.md): DDPG, TD3, EMAC, GEM, NECSA
 PAPER = {
     "Hopper": {"DDPG": 1181, "TD3": 2411, "EMAC": 2348, "GEM": 1150, "NECSA": 3027},
     "Walker2d": {"DDPG": 388, "TD3": 1756, "EMAC": 2338, "GEM": 1225, "NECSA": 3768},

@@ -1,7 +1,7 @@
 """EMAC (Kuznetsov & Filchenkov, IJCAI 2021) as its authors' code runs it (schatty/EMAC, HEAD 4efeed7).
 
 Read from their ``models/EMAC.py``, ``models/mem.py`` and ``models/utils.py`` (file:line readings in
-``shared/research/emac_gem.md``, section 1):
+``docs/research/emac_gem.md``, section 1):
 
 - **Base**: DDPG (one 256-256 critic and actor, actor updated every step, tau 0.005, Adam lr 1e-3,
   batch 256, exploration N(0, 0.1 max_action), gamma 0.99): ``--method emac`` runs on ``--algo

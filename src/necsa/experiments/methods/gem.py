@@ -1,7 +1,7 @@
 """GEM (Hu et al., ICML 2021) as its authors' code runs it (MouseHu/GEM, gem_mujoco, HEAD a9f0c68).
 
 Read from their ``td3_mem_gem.py``, ``td3_mem_backprop.py``, ``episodic_memory*.py`` and
-``policies.py`` (file:line readings in ``shared/research/emac_gem.md``, section 2):
+``policies.py`` (file:line readings in ``docs/research/emac_gem.md``, section 2):
 
 - **The memory is the replay buffer**: the last 100k transitions, raw states, stored a whole episode
   at a time (:class:`GemReplayBuffer`, from :func:`gem_buffer_class`); each entry holds two return

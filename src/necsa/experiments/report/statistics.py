@@ -57,7 +57,7 @@ __all__ = [
 ]
 
 
-# TD3 test return at 1M steps (shared/ANCHORS.md): the TD3 authors' curves (sfujim/TD3, 10 seeds),
+# TD3 test return at 1M steps (docs/ANCHORS.md): the TD3 authors' curves (sfujim/TD3, 10 seeds),
 # Humanoid and Swimmer from Tianshou's TD3 benchmark (10 seeds), which the TD3 authors do not report.
 TD3_REFERENCE = {
     "HalfCheetah": 9567.0,
@@ -72,7 +72,7 @@ TD3_REFERENCE = {
 }
 
 
-# Random-policy game scores (Mnih et al. 2015; the data-efficient Rainbow paper's table, shared/ANCHORS.md):
+# Random-policy game scores (Mnih et al. 2015; the data-efficient Rainbow paper's table, docs/ANCHORS.md):
 # the zero of Atari's normalised scores, since a run's own random episodes are lives with clipped rewards
 ATARI_RANDOM = {"Alien": 227.8, "Breakout": 1.7, "Enduro": 0.0, "MsPacman": 307.3, "Qbert": 163.9,
                 "SpaceInvaders": 148.0}  # fmt: skip
