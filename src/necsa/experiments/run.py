@@ -185,10 +185,10 @@ def _csv_lines(path: Path) -> list[str]:
         return f.readlines()
 
 
-def check_rows(path: Path, rows: int) -> None:
+def check_rows(path: Path, rows: int, lines: list[str] | None = None) -> None:
     """Refuse a log holding fewer than the ``rows`` rows a checkpoint recorded (deleted or cut since):
-    resuming would lose those rows without a word."""
-    have = max(len(_csv_lines(path)) - 1, 0)
+    resuming would lose those rows without a word. ``lines``: the file's, where already read."""
+    have = max(len(_csv_lines(path) if lines is None else lines) - 1, 0)
     if have < rows:
         raise ValueError(
             f"{path} holds {have} rows, but the checkpoint was written after {rows}: the file was deleted or cut "
@@ -199,8 +199,9 @@ def check_rows(path: Path, rows: int) -> None:
 def truncate_csv(path: Path, rows: int) -> None:
     """Keep the header and the first ``rows`` rows (atomically): the rows a checkpoint recorded
     (:func:`check_rows` first)."""
-    check_rows(path, rows)
-    atomic_write(path, "".join(_csv_lines(path)[: rows + 1]))
+    lines = _csv_lines(path)
+    check_rows(path, rows, lines)
+    atomic_write(path, "".join(lines[: rows + 1]))
 
 
 def count_rows(path: Path) -> int:

@@ -328,16 +328,17 @@ def finished_as_asked(config: TrainConfig) -> bool:
     """Whether ``config``'s run directory holds a finished run of these settings; one finished with
     other settings (a sweep rerun with other ``--steps``...) is refused, naming them, since skipping it
     would hand back the old run as the new one."""
-    run_dir = config.run_dir
-    if not is_finished(run_dir):
+    if not is_finished(config.run_dir):
         return False
-    diff = settings_diff(load_config(run_dir), config.resolved())
-    if diff:
-        raise ValueError(
-            f"{run_dir} is a finished run with other settings ({', '.join(diff)} differ): remove it, "
-            "or give the sweep another --out (nothing was run)"
-        )
+    _refuse_other_settings(config, "is a finished run", "remove it, or give the sweep another --out (nothing was run)")
     return True
+
+
+def _refuse_other_settings(config: TrainConfig, held: str, fix: str) -> None:
+    """Raise, naming the settings that differ, if ``config``'s run directory holds a run of other settings."""
+    diff = settings_diff(load_config(config.run_dir), config.resolved())
+    if diff:
+        raise ValueError(f"{config.run_dir} {held} with other settings ({', '.join(diff)} differ): {fix}")
 
 
 def run_one(config: TrainConfig) -> str:
@@ -350,12 +351,7 @@ def run_one(config: TrainConfig) -> str:
             (run_dir / "error.txt").unlink(missing_ok=True)
             try:
                 if (run_dir / "config.json").exists():
-                    diff = settings_diff(load_config(run_dir), config.resolved())
-                    if diff:
-                        raise ValueError(
-                            f"{run_dir} holds a run with other settings ({', '.join(diff)} differ): "
-                            "remove it or give the sweep another --out"
-                        )
+                    _refuse_other_settings(config, "holds a run", "remove it or give the sweep another --out")
                     resume_locked(run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
                 else:
                     train_locked(config)
