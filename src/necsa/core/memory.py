@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from necsa.core._kernels import kernels
+
 __all__ = ["EpisodicMemory", "MemoryState", "TableState"]
 
 _MIN_RECENT = 4096
@@ -28,6 +30,8 @@ _MAX_EPISODES = 2**31 - 1  # episodes a bounded memory can count
 _NEVER = 2**62  # an episode index later than any real one
 _MAX_COUNT = 2**53  # occurrence counts and episode counts beyond this would lose exactness (and later wrap)
 _SUM_TOLERANCE = 1e-6  # relative: how far a saved running sum may be from the one its patterns give
+_NO_DIR = np.zeros(0, np.int64)  # a run without a directory (a binary search), to the compiled kernels
+_COMPILED_FROM = 64  # batches smaller than this stay on the numpy path (the kernels' call costs more)
 
 
 @dataclass(frozen=True)
@@ -87,7 +91,7 @@ class _Run:
     ``numpy.searchsorted`` when its fullest bucket is wider than ``_MAX_WINDOW``.
     """
 
-    __slots__ = ("keys", "sums", "counts", "last", "indexed", "_padded", "_dir", "_shift", "_window")
+    __slots__ = ("keys", "sums", "counts", "last", "indexed", "_padded", "_dir", "_shift", "_window", "_kargs")
 
     def __init__(self, keys=None, sums=None, counts=None, indexed: bool = False, last=None) -> None:
         self.keys = np.empty(0, np.uint64) if keys is None else keys
@@ -100,7 +104,7 @@ class _Run:
 
     def _build_directory(self) -> None:
         n = self.keys.shape[0]
-        self._dir = None
+        self._dir = self._kargs = None
         if not self.indexed or n < _MIN_INDEXED:
             return
         bits = n.bit_length() - 1  # 2^bits <= n < 2^(bits + 1)
@@ -129,8 +133,33 @@ class _Run:
         # self.keys is a view of self._padded: count the padded array, once
         return self._padded.nbytes + self._dir.nbytes + self.sums.nbytes + self.counts.nbytes + extra
 
+    def kernel_args(self) -> tuple:
+        """The run as the compiled kernels take it: padded keys, length, directory, shift, window, sums, counts.
+
+        Kept until the run changes shape (``_build_directory`` runs after every insert); the sums
+        and counts are updated in place, so the tuple stays valid between inserts."""
+        if self._kargs is None:
+            if self._dir is None:
+                self._kargs = (self.keys, self.keys.shape[0], _NO_DIR, np.uint64(0), 0, self.sums, self.counts)
+            else:
+                n, w = self.keys.shape[0], self._window.shape[0]
+                self._kargs = (self._padded, n, self._dir, self._shift, w, self.sums, self.counts)
+        return self._kargs
+
     def find(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of ``q`` in this run (always valid indices) and whether each key is present."""
+        n = self.keys.shape[0]
+        if n == 0:
+            return np.zeros(q.shape[0], np.intp), np.zeros(q.shape[0], bool)
+        k = kernels() if q.shape[0] >= _COMPILED_FROM else None
+        if k is not None:
+            pos, hit = np.empty(q.shape[0], np.intp), np.empty(q.shape[0], bool)
+            k.run_find(q, *self.kernel_args()[:5], pos, hit)
+            return pos, hit
+        return self.find_numpy(q)
+
+    def find_numpy(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`find` in numpy (the reference of the compiled kernel)."""
         n = self.keys.shape[0]
         if n == 0:
             return np.zeros(q.shape[0], np.intp), np.zeros(q.shape[0], bool)
@@ -216,7 +245,7 @@ class _Table:
         return pos_m, in_m, pos_r, in_r
 
     def gather(self, located) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Sums, counts (1 where absent, so that ``s / c`` is defined) and presence of located keys."""
+        """Sums (0 where absent), counts (1 where absent, so that ``s / c`` is defined) and presence of located keys."""
         pos_m, in_m, pos_r, in_r = located
         main, recent = self.main, self.recent
         s = np.where(in_m, main.sums[pos_m] if len(main) else 0.0, recent.sums[pos_r] if len(recent) else 0.0)
@@ -225,6 +254,17 @@ class _Table:
         if self.n_dead:  # a tombstone (an evicted pattern not compacted away yet) has count 0: absent
             found &= c > 0
         c[~found] = 1
+        s[~found] = 0.0
+        return s, c, found
+
+    def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``gather(locate(q))``: in one compiled pass over the keys where numba is there."""
+        k = kernels() if q.shape[0] >= _COMPILED_FROM else None
+        if k is None:
+            return self.gather(self.locate(q))
+        m = q.shape[0]
+        s, c, found = np.empty(m), np.empty(m, np.int64), np.empty(m, bool)
+        k.table_gather(q, *self.main.kernel_args(), *self.recent.kernel_args(), s, c, found)
         return s, c, found
 
     def add(self, u, add, cnt, located, n0: float, exact: float | None, episode: int = 0) -> None:
@@ -579,7 +619,7 @@ class EpisodicMemory:
     @property
     def mean_score(self) -> float:
         """``c_bar``: the unweighted mean score over all stored patterns (0 when undefined)."""
-        return self.mean_scores()[-1]
+        return self._mean_score(self._tables[-1])
 
     def mean_scores(self) -> list[float]:
         """``c_bar`` of each table (order 1 first with back-off)."""
@@ -607,8 +647,7 @@ class EpisodicMemory:
         return np.where(found, np.clip((self._averages(s, c, found) - self.g_min) / span, 0.0, 1.0), 0.0)
 
     def _find(self, keys, table: int = -1):
-        t = self._tables[table]
-        return t.gather(t.locate(np.asarray(keys, dtype=np.uint64)))
+        return self._tables[table].lookup(np.ascontiguousarray(keys, dtype=np.uint64))
 
     def lookup(self, keys: np.ndarray, table: int = -1) -> tuple[np.ndarray, np.ndarray]:
         """Average return ``A_p`` of each key (0 where absent) and whether it is stored."""
@@ -625,11 +664,21 @@ class EpisodicMemory:
 
         ``b`` is ``c_bar`` (the paper), or ``baseline`` where given.
         """
-        s, c, found = self._find(keys)
-        if self.return_range == 0.0 or not found.any():
-            return np.zeros(found.shape[0]), found
-        b = self.mean_score if baseline is None else baseline
-        return np.where(found, epsilon * (self._scores(s, c, found) - b), 0.0), found
+        q = np.ascontiguousarray(keys, dtype=np.uint64)
+        span = self.return_range
+        k = kernels() if q.shape[0] >= _COMPILED_FROM and span != 0.0 else None
+        if k is None:
+            s, c, found = self._find(q)
+            if span == 0.0 or not found.any():
+                return np.zeros(found.shape[0]), found
+            b = self.mean_score if baseline is None else baseline
+            return np.where(found, epsilon * (self._scores(s, c, found) - b), 0.0), found
+        t = self._tables[-1]
+        b = self._mean_score(t) if baseline is None else baseline
+        out, found = np.empty(q.shape[0]), np.empty(q.shape[0], bool)
+        k.table_deltas(q, *t.main.kernel_args(), *t.recent.kernel_args(), self.prior, self.g_mean, self.g_min, span,
+                       float(epsilon), float(b), out, found)  # fmt: skip
+        return out, found
 
     # ----------------------------------------------------------------------------- updates
     def observe(self, keys: list[np.ndarray], episode_return: float, values: list[np.ndarray] | None = None,
@@ -751,8 +800,12 @@ class EpisodicMemory:
             raise ValueError("memory has patterns but n_episodes is 0: the file is corrupt")
         if unset and n_ep > 0:
             raise ValueError(f"n_episodes is {n_ep} but no return range was saved: the file is corrupt")
-        if state.baseline is not None and not math.isfinite(state.baseline):
-            raise ValueError(f"baseline is {state.baseline!r}, not finite: the file is corrupt")
+        # the behaviour baseline is a moving average of window scores, which lie in [0, 1] (SPEC 10.3)
+        if state.baseline is not None and not 0.0 <= state.baseline <= 1.0:
+            raise ValueError(
+                f"baseline is {state.baseline!r}, outside [0, 1] (it averages window scores, which lie in [0, 1]): "
+                "the file is corrupt"
+            )
         bounded = {t.bounded for t in tables}
         if len(bounded) > 1 or (bounded == {True}) != (capacity is not None):
             raise ValueError("memory's bounded tables do not fit its capacity setting: the file is corrupt")

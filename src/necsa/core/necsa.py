@@ -39,6 +39,8 @@ _FORMAT_NAME = "necsa-core"
 
 def _as_keys(keys) -> np.ndarray:
     """Pattern keys as a 1-D uint64 array, or a ValueError (floats, negatives, text are no keys)."""
+    if type(keys) is np.ndarray and keys.dtype == np.uint64 and keys.ndim == 1:  # the replay buffers' fast path
+        return keys
     a = np.asarray(keys)
     if a.ndim != 1 or not (a.dtype == np.uint64 or (np.issubdtype(a.dtype, np.integer) and (a >= 0).all())):
         raise ValueError(
@@ -420,6 +422,8 @@ class Necsa:
         no whole episode: the ``episode`` baseline, the ``potential`` form and back-off need one.
         """
         c = self.config
+        if getattr(self, "_lookup_checked", None) is c:  # the config is frozen: one check per config
+            return
         for bad, name in (
             (c.baseline == "episode", "baseline='episode' (the mean over the whole episode)"),
             (c.form == "potential", "form='potential' (the next step's window)"),
@@ -430,6 +434,7 @@ class Necsa:
                     f"{name} needs the whole episode at revision time: revise whole episodes "
                     "(process / the 'episode' revision mode) or leave the setting at its default"
                 )
+        self._lookup_checked = c
 
     @_one_thread
     def deltas(self, keys) -> np.ndarray:
