@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import stat
 import tempfile
 from collections.abc import Callable
@@ -33,7 +34,8 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_savez", "check_target", "open_regular", "read_bytes", "read_text", "synced_write"]
+__all__ = ["atomic_write", "atomic_savez", "check_target", "is_leftover", "open_regular", "read_bytes", "read_text",
+           "remove_leftovers", "synced_write"]  # fmt: skip
 
 Data = bytes | str | Callable[[BinaryIO], None]
 
@@ -161,6 +163,29 @@ def atomic_write(path: str | os.PathLike, data: Data) -> Path:
         _remove(tmp)
         raise
     return shown
+
+
+_LEFTOVER = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")  # atomic_write's temporary file (tempfile.mkstemp's names)
+
+
+def is_leftover(name: str) -> bool:
+    """Whether a file name is one of :func:`atomic_write`'s temporary files (left by a writer killed mid-write)."""
+    return _LEFTOVER.fullmatch(name) is not None
+
+
+def remove_leftovers(directory: str | os.PathLike) -> list[str]:
+    """Delete :func:`atomic_write`'s leftover temporary files (regular files only) in ``directory``.
+
+    Call it only where no writer can be at work, under the directory's lock. Returns the names removed."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    removed = []
+    for p in d.iterdir():
+        if is_leftover(p.name) and stat.S_ISREG(p.lstat().st_mode):  # never a link, never a directory
+            p.unlink()
+            removed.append(p.name)
+    return removed
 
 
 def _remove(tmp: str) -> None:

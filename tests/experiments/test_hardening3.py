@@ -481,3 +481,85 @@ def test_a_saved_core_whose_cell_settings_were_edited_is_refused(tmp_path, key, 
     np.savez(tmp_path / "bad.npz", **edited)
     with pytest.raises(ValueError, match="do not make the keys it was saved with"):
         Necsa.load(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("baseline", [1e300, -50.0, 1.5, float("nan")])
+def test_a_saved_behaviour_baseline_outside_the_score_range_is_refused(tmp_path, baseline):
+    """Red-team D61: a ``baseline="behaviour"`` core whose saved baseline was edited to 1e300 loaded and
+    revised by about 1e300. The baseline averages window scores, so it lies in [0, 1]."""
+    import json
+
+    import numpy as np
+
+    from necsa import Necsa
+
+    rng = np.random.default_rng(0)
+    core = Necsa(-np.ones(3), np.ones(3), grid=3, order=1, epsilon=0.5, baseline="behaviour")
+    for _ in range(8):
+        core.process(rng.uniform(-1, 1, (30, 3)), rng.normal(size=30))
+    assert core.memory.baseline is not None
+    core.save(tmp_path / "core.npz")
+    with np.load(tmp_path / "core.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["baseline"] = baseline
+    np.savez(tmp_path / "bad.npz", **dict(arrays, meta=np.array(json.dumps(meta))))
+    assert Necsa.load(tmp_path / "core.npz").memory.baseline == core.memory.baseline
+    with pytest.raises(ValueError, match=r"baseline is .* outside \[0, 1\]"):
+        Necsa.load(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("threads", [0, -3, 257, 100_000])
+def test_thread_counts_outside_what_a_process_can_hold_are_refused(threads):
+    """Red-team D14: ``--threads 100000`` exhausted the address space with thread stacks, and the
+    failed ``import mujoco`` that followed blamed the installation."""
+    from necsa.experiments.config import TrainConfig
+
+    with pytest.raises(ValueError, match=r"--threads must be in \[1, 256\]"):
+        TrainConfig(env="InvertedPendulum-v5", threads=threads).resolved().validate()
+    TrainConfig(env="InvertedPendulum-v5", threads=256).resolved().validate()
+
+
+def test_a_run_that_stopped_before_its_first_checkpoint_can_be_rerun_with_other_settings(tmp_path, capsys):
+    """Red-team D3: EMAC's "raise --learning-starts" came after config.json, the CSVs and tb/ were
+    written, and the retry with a larger --learning-starts was refused as "a run with other settings",
+    so the user had to delete the directory by hand. A run with no checkpoint has nothing to resume:
+    the new settings replace it (rows, config and events), with a warning."""
+    import json
+
+    out = tmp_path / "e"
+    base = ["train", "--env", "InvertedPendulum-v5", "--method", "emac", "--steps", "300", "--eval-every", "300",
+            "--eval-episodes", "1", "--hidden-sizes", "16", "--quiet", "--out", str(out)]  # fmt: skip
+    assert main([*base, "--learning-starts", "1"]) == 2
+    assert "raise --learning-starts" in capsys.readouterr().err
+    assert (out / "config.json").exists()
+    assert main([*base, "--learning-starts", "200"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("never reached a checkpoint or logged a row: replacing it") == 1
+    assert json.loads((out / "config.json").read_text())["learning_starts"] == 200
+    assert sorted(p.name for p in (out / "tb").iterdir()) == ["run_1", "sb3_1"]  # the failed start's (_1) are gone
+    # a run with a logged row (or a checkpoint) is never replaced by other settings
+    (out / "summary.json").unlink()
+    assert main([*base, "--learning-starts", "250"]) == 2
+    assert "holds a run with other settings (learning_starts differ)" in capsys.readouterr().err
+
+
+def test_a_writers_leftover_temporary_file_neither_blocks_nor_stays(tmp_path):
+    """Red-team D26: a kill -9 inside atomic_write leaves ``.config.json.k2j3h4.tmp``; the directory was
+    then refused as "not empty and holds no run" for good. A leftover is no run, and is removed under
+    the lock; other files (a link named like one, a foreign file) stay, and still block."""
+    from necsa.io import is_leftover
+
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / ".lock").write_text("")
+    (run / ".config.json.k2j3h4_x.tmp").write_text("{")
+    assert is_leftover(".config.json.k2j3h4_x.tmp") and not is_leftover("config.json.tmp")
+    assert main([*TRAIN_OK, *TINY, "--steps", "300", "--no-necsa", "--out", str(run)]) == 0
+    assert not list(run.glob(".*.tmp")) and (run / "summary.json").exists()
+    other = tmp_path / "o"
+    other.mkdir()
+    (other / ".run.json.abcdefgh.tmp").symlink_to(tmp_path / "r" / "summary.json")
+    (other / "notes.txt").write_text("mine\n")
+    assert main([*TRAIN_OK, *TINY, "--steps", "300", "--no-necsa", "--out", str(other)]) == 2
+    assert (other / ".run.json.abcdefgh.tmp").is_symlink() and (other / "notes.txt").exists()

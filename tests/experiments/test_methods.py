@@ -378,6 +378,29 @@ def test_gem_networks_are_theirs():
     }
 
 
+def test_gem_refresh_in_cache_sized_blocks_gives_the_one_pass_values(monkeypatch):
+    """The refresh's forward passes run in blocks of FORWARD_BLOCK states (for the cache), the noise
+    drawn per REFRESH_CHUNK as before: the state values equal one pass over each chunk."""
+    import torch
+
+    import necsa.experiments.methods.gem as gem
+
+    learner, policy = gem.gem_learner_class()
+    model = learner(policy, gym.make("Hopper-v5"), policy_kwargs=dict(net_arch=[64, 48], n_critics=4),
+                    learning_starts=0, verbose=0, seed=0)  # fmt: skip
+    obs = np.random.default_rng(0).normal(size=(5000, 11)).astype(np.float32)
+    monkeypatch.setattr(gem, "REFRESH_CHUNK", 3000)  # two chunks, the second cut short
+    got = []
+    for block in (gem.FORWARD_BLOCK, 10**9, 333):
+        monkeypatch.setattr(gem, "FORWARD_BLOCK", block)
+        torch.manual_seed(1)
+        got.append(model._state_values(obs))
+    for v1, v2 in got[1:]:
+        np.testing.assert_allclose(v1, got[0][0], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(v2, got[0][1], rtol=1e-6, atol=1e-6)
+    assert got[0][0].shape == (5000,) and not np.array_equal(got[0][0], got[0][1])
+
+
 GEM_SMALL = dict(SMALL, method="gem", steps=1500, learning_starts=500, hidden_sizes=(32, 32), checkpoint_every=500)
 
 

@@ -53,6 +53,9 @@ DEVICES: tuple[str, ...] = typing.get_args(Device)
 BOOKKEEPING = ("out", "quiet", "threads", "device")
 # settings that may change when a run is resumed (they do not change what is computed)
 RESUME_OVERRIDES = ("quiet", "threads", "device")
+# more torch threads than this exhausts a process's address space (each thread has its stack) long
+# before it could help; a run's threads beyond the machine's cores only compete with each other
+MAX_THREADS = 256
 
 
 @dataclass
@@ -295,8 +298,11 @@ class TrainConfig:
                 raise ValueError(f"{flag} is too large: {v}")
         if not 0 <= self.seed < 2**32:
             raise ValueError(f"--seed must be in [0, 2^32), got {self.seed}")
-        if self.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        if not 1 <= self.threads <= MAX_THREADS:
+            raise ValueError(
+                f"--threads must be in [1, {MAX_THREADS}] (torch threads of one run; this machine has "
+                f"{os.cpu_count()} cores), got {self.threads}"
+            )
         for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
             v = getattr(self, name)
             if v is not None and not lo < v <= hi:

@@ -29,6 +29,7 @@ import dataclasses
 import json
 import logging
 import platform
+import shutil
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
@@ -358,6 +359,9 @@ class Run:
             atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
             for name in ("eval.csv", "episodes.csv"):
                 (run_dir / name).unlink(missing_ok=True)
+            tb = run_dir / "tb"  # the events of an earlier start from step 0 (never through a link)
+            if tb.is_dir() and not tb.is_symlink():
+                shutil.rmtree(tb)
         else:
             if (checkpoint / RUN_STATE).exists():
                 extra = json.loads(read_text(checkpoint / RUN_STATE))

@@ -20,7 +20,7 @@ import os
 from pathlib import Path
 
 from necsa.experiments import registry
-from necsa.experiments.checkpoint import CheckpointUnreadable
+from necsa.experiments.checkpoint import CheckpointUnreadable, checkpoint_dirs
 from necsa.experiments.config import (
     BOOKKEEPING,
     RESUME_OVERRIDES,
@@ -31,6 +31,7 @@ from necsa.experiments.config import (
 from necsa.experiments.envs import check_vector_spaces, make_env
 from necsa.experiments.lock import run_lock
 from necsa.experiments.methods.necsa import build_core
+from necsa.io import is_leftover, open_regular, remove_leftovers
 
 __all__ = [
     "BOOKKEEPING",
@@ -59,13 +60,14 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
 SWEEP_FILES = frozenset({".lock", "error.txt", "log.txt"})
 
 
-def _holds_same_run(config: TrainConfig) -> bool:
+def _holds_same_run(config: TrainConfig, warn: bool = True) -> bool:
     """Whether ``--out`` holds an unfinished run of these settings (to resume); a new or empty directory
     gives False; anything else is refused before a file is touched."""
     d = config.run_dir
     if d.exists() and not d.is_dir():
         raise ValueError(f"--out {d} is a file: give a new or an empty directory")
-    names = sorted({p.name for p in d.iterdir()} - SWEEP_FILES) if d.exists() else []
+    # what a writer killed inside atomic_write leaves (``.config.json.k2j3h4.tmp``) makes no run either
+    names = sorted({p.name for p in d.iterdir() if not is_leftover(p.name)} - SWEEP_FILES) if d.exists() else []
     if not names:
         return False
     if "config.json" not in names:
@@ -76,11 +78,31 @@ def _holds_same_run(config: TrainConfig) -> bool:
     if is_finished(d):
         raise ValueError(f"--out {d} holds a finished run: choose another --out (nothing was touched)")
     diff = settings_diff(load_config(d), config)
+    if diff and _never_started(d):
+        # it stopped before its first checkpoint and its first logged row (say at its first update): nothing
+        # of it can be resumed or read, so the new settings start afresh in its place
+        if warn:
+            log.warning("%s holds a run with other settings (%s differ) that never reached a checkpoint or "
+                        "logged a row: replacing it", d, ", ".join(diff))  # fmt: skip
+        return False
     if diff:
         raise ValueError(
             f"--out {d} holds a run with other settings ({', '.join(diff)} differ): choose another --out, "
             f"or continue that run with --resume {d}"
         )
+    return True
+
+
+def _never_started(run_dir: Path) -> bool:
+    """Whether a run directory holds no checkpoint and no logged row (its CSVs hold their header at most)."""
+    if checkpoint_dirs(run_dir):
+        return False
+    for name in ("eval.csv", "episodes.csv"):
+        if (run_dir / name).exists():
+            with open_regular(run_dir / name) as f:
+                f.readline()
+                if f.readline():
+                    return False
     return True
 
 
@@ -93,7 +115,7 @@ def train(config: TrainConfig) -> Path:
     second process writing the same directory is refused, naming this one.
     """
     config = config.resolved()
-    _holds_same_run(config)  # a foreign or finished directory is refused before the lock file goes into it
+    _holds_same_run(config, warn=False)  # a foreign or finished directory is refused before the lock file goes in
     with run_lock(config.run_dir):
         return train_locked(config)
 
@@ -101,6 +123,7 @@ def train(config: TrainConfig) -> Path:
 def train_locked(config: TrainConfig) -> Path:
     """:func:`train` for a caller that holds the run directory's lock (a sweep's run)."""
     config = config.resolved()
+    remove_leftovers(config.run_dir)  # the lock is held: no writer of this directory is running
     if _holds_same_run(config):
         log.warning("%s holds this run, unfinished: continuing it", config.run_dir)
         return resume_locked(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
@@ -139,6 +162,7 @@ def resume_locked(run_dir: str | os.PathLike, **overrides) -> Path:
     config.validate()  # the overrides are checked as a new run's settings are (--threads 0 ...)
     if is_finished(run_dir):
         raise ValueError(f"{run_dir} is finished (summary.json exists): nothing to resume")
+    remove_leftovers(run_dir)  # the lock is held: no writer of this directory is running
     return _run(config, resume=True)
 
 

@@ -58,7 +58,10 @@ __all__ = [
 PAIRINGS = ("broadcast", "paired")
 MAX_HORIZON = 1000  # their max_step
 ALPHA = 0.5  # the asymmetric loss's alpha (their train.py at HEAD)
-REFRESH_CHUNK = 16_384  # states per forward pass of a refresh
+REFRESH_CHUNK = 16_384  # states per draw of a refresh's target-smoothing noise (one randn per chunk)
+# states per forward pass of a refresh: a block's activations (1024 x 403 floats, 1.6 MB) stay in the
+# core's cache, where 16k-state passes went to memory and took 1.9x as long (BENCHMARKS "GEM's refresh")
+FORWARD_BLOCK = 1024
 
 
 def gem_defaults(env: str, algo: str) -> dict[str, Any]:
@@ -326,14 +329,17 @@ def gem_learner_class() -> type:
         def _state_values(self, next_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             """``min(Q'1, Q'2)`` and ``min(Q'3, Q'4)`` at smoothed target actions, for each state."""
             v = []
+            blocks = lambda n: range(0, n, FORWARD_BLOCK)  # noqa: E731
             with th.no_grad():
                 for i in range(0, len(next_obs), REFRESH_CHUNK):
                     s = th.as_tensor(next_obs[i : i + REFRESH_CHUNK], dtype=th.float32, device=self.device)
-                    a = self.actor_target(s)
+                    a = th.cat([self.actor_target(s[j : j + FORWARD_BLOCK]) for j in blocks(len(s))])
                     noise = (th.randn_like(a) * self.target_policy_noise).clamp(-self.target_noise_clip,
                                                                                 self.target_noise_clip)  # fmt: skip
-                    q = th.cat(self.critic_target(s, (a + noise).clamp(-1, 1)), dim=1)  # (n, 4)
-                    v.append(th.stack([q[:, :2].min(1).values, q[:, 2:].min(1).values], dim=1).cpu().numpy())
+                    a = (a + noise).clamp(-1, 1)
+                    for j in blocks(len(s)):
+                        q = th.cat(self.critic_target(s[j : j + FORWARD_BLOCK], a[j : j + FORWARD_BLOCK]), dim=1)
+                        v.append(th.stack([q[:, :2].min(1).values, q[:, 2:].min(1).values], dim=1).cpu().numpy())
             out = np.concatenate(v).astype(np.float64)
             return out[:, 0], out[:, 1]
 
