@@ -1,6 +1,7 @@
 """Speed and memory of the NECSA core against a plain Python version of the authors' scheme.
 
 Run:  python benchmarks/core.py [--steps 1000000] [--plain-steps 200000] [--out benchmarks/results/core.json]
+      python benchmarks/core.py --lookups-only --out benchmarks/results/core_lookups.json
 
 Both implementations process the same generated traces (smooth AR(1) state-action vectors),
 one after the other in this one process, so the ratio compares like with like. The plain scheme
@@ -181,6 +182,71 @@ def memory_at_one_million(order=3, seed=0):
     }
 
 
+def measure_lookups(rounds: int = 7, seed: int = 0) -> dict:
+    """A lookup of 256 keys at exactly 1M patterns, side by side in one process, rounds interleaved:
+    ``Necsa.deltas`` with the compiled kernels, ``Necsa.deltas`` on the numpy path (the reference),
+    and ``np.searchsorted`` of the same keys in the sorted stored keys (a plain binary search, which
+    returns positions only). Two kinds of batch: all stored keys (as :func:`memory_at_one_million`),
+    and half stored, half unknown (the replay buffer's mix early on). Each round times 500 batches
+    drawn at random from the 1M keys (cold memory); the median over rounds is kept."""
+    import necsa.core.memory as memory_module
+    from necsa.core._kernels import kernels
+
+    if kernels() is None:
+        raise SystemExit("the compiled lookups need numba: pip install -e '.[fast]' (or unset NECSA_NUMBA=0)")
+    rng = np.random.default_rng(seed)
+    core = Necsa(-np.ones(2), np.ones(2), grid=5, order=3)
+    for _ in range(1000):
+        core.memory.add_episode(rng.integers(0, 2**63, size=1000).astype(np.uint64), float(rng.normal()))
+    keys = core.memory.state().keys
+    stored = np.sort(keys)
+    n = keys.shape[0]
+    batches = {"stored": keys[rng.integers(0, n, size=(500, 256))]}
+    mixed = keys[rng.integers(0, n, size=(500, 256))]
+    mixed[:, ::2] = rng.integers(0, 2**63, size=(500, 128)).astype(np.uint64)
+    batches["half unknown"] = mixed
+    numpy_path = lambda: None  # noqa: E731
+    compiled = memory_module.kernels
+
+    def time_it(fn, b) -> float:
+        for x in b[:20]:
+            fn(x)
+        t0 = time.perf_counter()
+        for x in b:
+            fn(x)
+        return (time.perf_counter() - t0) / len(b) * 1e6
+
+    out: dict = {"patterns": n, "rounds": rounds}
+    for kind, b in batches.items():
+        t: dict[str, list[float]] = {"compiled": [], "numpy": [], "searchsorted": []}
+        for _ in range(rounds):
+            memory_module.kernels = compiled
+            t["compiled"].append(time_it(core.deltas, b))
+            memory_module.kernels = numpy_path
+            t["numpy"].append(time_it(core.deltas, b))
+            memory_module.kernels = compiled
+            t["searchsorted"].append(time_it(lambda x: np.searchsorted(stored, x), b))
+        med = {k: float(np.median(v)) for k, v in t.items()}
+        out[kind] = {
+            "us_median": med,
+            "us_all": t,
+            "compiled_over_searchsorted": med["compiled"] / med["searchsorted"],
+            "numpy_over_compiled": med["numpy"] / med["compiled"],
+        }
+    return out
+
+
+def print_lookups(m: dict) -> None:
+    for kind in ("stored", "half unknown"):
+        r = m[kind]["us_median"]
+        print(
+            f"lookup of 256 keys at {m['patterns']} patterns ({kind}): compiled {r['compiled']:.1f} us, numpy path "
+            f"{r['numpy']:.1f} us, np.searchsorted {r['searchsorted']:.1f} us; compiled / searchsorted "
+            f"{m[kind]['compiled_over_searchsorted']:.2f}, numpy / compiled {m[kind]['numpy_over_compiled']:.1f}x "
+            f"(medians of {m['rounds']} rounds)"
+        )
+
+
 # SPEC 8 and 10 settings, each on its own, against the default (sections 1-7)
 VARIANTS = {
     "default": {},
@@ -349,7 +415,18 @@ def main() -> None:
         help="measure only these settings beside the default (default: all)",
     )
     ap.add_argument("--load-only", action="store_true", help="measure only Necsa.load of 5M patterns (into --out)")
+    ap.add_argument("--lookups-only", action="store_true",
+                    help="only the 256-key lookup at 1M patterns (into --out)")  # fmt: skip
     args = ap.parse_args()
+    if args.lookups_only:
+        lookups = measure_lookups()
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        machine = f"{platform.machine()}, {platform.processor() or 'cpu'}, {os.cpu_count()} cores"
+        args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "machine": machine, "lookups": lookups},
+                                       indent=2))  # fmt: skip
+        print_lookups(lookups)
+        print(f"wrote {args.out}")
+        return
     if args.load_only:
         load = measure_load()
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -308,6 +308,27 @@ def plot_check(groups: dict, path: Path) -> None:
 COST_METHODS = ("TD3", "DDPG", "EMAC-DDPG", "GEM-TD3", "NECSA-critic-DDPG")
 
 
+def _gem_flops_per_state(obs_dim: int, act_dim: int, h0: int = 400, h1: int = 300) -> int:
+    """Multiply-adds x 2 of GEM's refresh per stored state: the target actor, then four target critics
+    (``[s; a] -> h0``, ``[h; a] -> h1``, ``h1 -> 1``); LayerNorms and activations are not counted."""
+    actor = obs_dim * h0 + h0 * h1 + h1 * act_dim
+    critic = (obs_dim + act_dim) * h0 + (h0 + act_dim) * h1 + h1
+    return 2 * (actor + 4 * critic)
+
+
+def _sgemm_rate(m: int = 1024, k: int = 403, n: int = 300, reps: int = 200) -> float:
+    """GFLOP/s of one thread's float32 matrix product at the shape of a critic's second layer."""
+    import torch
+
+    a, w = torch.randn(m, k), torch.randn(n, k)
+    for _ in range(10):
+        torch.nn.functional.linear(a, w)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        torch.nn.functional.linear(a, w)
+    return reps * 2 * m * k * n / (time.perf_counter() - t0) / 1e9
+
+
 def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, names=COST_METHODS) -> int:
     """Seconds per env step of TD3, DDPG, EMAC-DDPG, GEM-TD3 and NECSA-critic-DDPG (``names``; TD3
     always) on Hopper, with the buffer (the methods' memories) holding ``sizes`` transitions, measured
@@ -395,6 +416,11 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
                 out["sizes"][n][key] = float(np.median(models[name][1]))
         if refresh:
             out["sizes"][n]["gem_refresh_seconds"] = float(np.median(refresh))
+            flops = n * _gem_flops_per_state(obs_dim, act_dim)  # the target actor and four critics, per state
+            rate = _sgemm_rate()
+            out["sizes"][n]["gem_refresh_gflop"] = flops / 1e9
+            out["sizes"][n]["sgemm_gflops_one_thread"] = rate
+            out["sizes"][n]["gem_refresh_over_flop_floor"] = float(np.median(refresh)) / (flops / 1e9 / rate)
         print(n, json.dumps(out["sizes"][n]), flush=True)
     report.mkdir(parents=True, exist_ok=True)
     suffix = "" if set(names) == set(COST_METHODS) else "_" + "_".join(names)

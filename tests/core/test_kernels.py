@@ -18,6 +18,12 @@ from necsa.core._kernels import kernels
 pytestmark = pytest.mark.skipif(kernels() is None, reason="numba is not installed (pip install necsa[fast])")
 
 
+@pytest.fixture(autouse=True)
+def _compiled_at_every_size(monkeypatch):
+    """The kernels serve tables of any size here (by default only from 64k patterns)."""
+    monkeypatch.setattr(memory_module, "_COMPILED_PATTERNS", 0)
+
+
 class _NumpyPath:
     """A context in which the memory takes the numpy path (the reference)."""
 

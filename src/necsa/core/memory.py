@@ -31,7 +31,16 @@ _NEVER = 2**62  # an episode index later than any real one
 _MAX_COUNT = 2**53  # occurrence counts and episode counts beyond this would lose exactness (and later wrap)
 _SUM_TOLERANCE = 1e-6  # relative: how far a saved running sum may be from the one its patterns give
 _NO_DIR = np.zeros(0, np.int64)  # a run without a directory (a binary search), to the compiled kernels
-_COMPILED_FROM = 64  # batches smaller than this stay on the numpy path (the kernels' call costs more)
+# where the compiled kernels are used: batches of at least _COMPILED_FROM keys (below, a call costs more than
+# it saves) in a table of at least _COMPILED_PATTERNS patterns (below, numpy's lookup is a few us slower at
+# most, and a process that never gets there does not pay numba's import and cache load, about 1.3 s)
+_COMPILED_FROM = 64
+_COMPILED_PATTERNS = 65_536
+
+
+def _compiled(batch: int, patterns: int):
+    """The compiled kernels where they pay, else None (the numpy path)."""
+    return kernels() if batch >= _COMPILED_FROM and patterns >= _COMPILED_PATTERNS else None
 
 
 @dataclass(frozen=True)
@@ -91,21 +100,25 @@ class _Run:
     ``numpy.searchsorted`` when its fullest bucket is wider than ``_MAX_WINDOW``.
     """
 
-    __slots__ = ("keys", "sums", "counts", "last", "indexed", "_padded", "_dir", "_shift", "_window", "_kargs")
+    __slots__ = ("keys", "sums", "counts", "last", "indexed", "lazy", "_padded", "_dir", "_shift", "_window",
+                 "_kargs")  # fmt: skip
 
-    def __init__(self, keys=None, sums=None, counts=None, indexed: bool = False, last=None) -> None:
+    def __init__(self, keys=None, sums=None, counts=None, indexed: bool = False, last=None, lazy: bool = False):
         self.keys = np.empty(0, np.uint64) if keys is None else keys
         self.sums = np.empty(0, np.float64) if sums is None else sums
         self.counts = np.empty(0, np.int64) if counts is None else counts
         # bounded memories only: the episode that last updated each pattern, -1 once it is evicted
         self.last = last
         self.indexed = indexed
+        # lazy (the recent run, which changes every episode): the directory is built by the first compiled
+        # lookup after a change, so that a memory that is only updated (episode revision) never builds it
+        self.lazy = lazy
         self._build_directory()
 
-    def _build_directory(self) -> None:
+    def _build_directory(self, now: bool = False) -> None:
         n = self.keys.shape[0]
         self._dir = self._kargs = None
-        if not self.indexed or n < _MIN_INDEXED:
+        if not self.indexed or n < _MIN_INDEXED or (self.lazy and not now):
             return
         bits = n.bit_length() - 1  # 2^bits <= n < 2^(bits + 1)
         shift = np.uint64(64 - bits)
@@ -139,6 +152,8 @@ class _Run:
         Kept until the run changes shape (``_build_directory`` runs after every insert); the sums
         and counts are updated in place, so the tuple stays valid between inserts."""
         if self._kargs is None:
+            if self.lazy and self._dir is None:
+                self._build_directory(now=True)
             if self._dir is None:
                 self._kargs = (self.keys, self.keys.shape[0], _NO_DIR, np.uint64(0), 0, self.sums, self.counts)
             else:
@@ -151,7 +166,7 @@ class _Run:
         n = self.keys.shape[0]
         if n == 0:
             return np.zeros(q.shape[0], np.intp), np.zeros(q.shape[0], bool)
-        k = kernels() if q.shape[0] >= _COMPILED_FROM else None
+        k = _compiled(q.shape[0], n)
         if k is not None:
             pos, hit = np.empty(q.shape[0], np.intp), np.empty(q.shape[0], bool)
             k.run_find(q, *self.kernel_args()[:5], pos, hit)
@@ -215,7 +230,7 @@ class _Table:
     def __init__(self, bounded: bool = False) -> None:
         self.bounded = bounded
         self.main = self._run(indexed=True)
-        self.recent = self._run()
+        self.recent = self._run(indexed=True, lazy=True)
         self.sum_a = 0.0  # sum_p E_p / (eta_p + n0): with n0 = 0 the sum of the pattern averages A_p
         self.sum_w = 0.0  # sum_p 1 / (eta_p + n0), kept only when n0 > 0
         self.n_dead = 0  # tombstones of evicted patterns in the runs
@@ -231,8 +246,8 @@ class _Table:
         self.queue: np.ndarray | None = None
         self.queue_last = self.queue_horizon = self.queue_next = None
 
-    def _run(self, indexed: bool = False) -> _Run:
-        return _Run(indexed=indexed, last=np.empty(0, _LAST) if self.bounded else None)
+    def _run(self, indexed: bool = False, lazy: bool = False) -> _Run:
+        return _Run(indexed=indexed, last=np.empty(0, _LAST) if self.bounded else None, lazy=lazy)
 
     def __len__(self) -> int:
         return len(self.main) + len(self.recent) - self.n_dead
@@ -259,7 +274,7 @@ class _Table:
 
     def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``gather(locate(q))``: in one compiled pass over the keys where numba is there."""
-        k = kernels() if q.shape[0] >= _COMPILED_FROM else None
+        k = _compiled(q.shape[0], len(self.main) + len(self.recent))
         if k is None:
             return self.gather(self.locate(q))
         m = q.shape[0]
@@ -448,7 +463,7 @@ class _Table:
             if queue is not None:
                 queue = (np.cumsum(keep_m) - 1)[queue]
         moved = self.main.insert(r.keys, r.sums, r.counts, r.last, track=queue is not None)
-        self.recent = self._run()
+        self.recent = self._run(indexed=True, lazy=True)
         self.recent_floor = _NEVER
         if queue is not None:  # (the queue's horizon stays: every pattern up to it is still in the main run)
             self.queue, self.queue_last, self.queue_next = moved[queue], queue_last, 0
@@ -512,7 +527,7 @@ class _Table:
         if t.n_dead:  # tombstones: count 0 in memory, in a new array (so not copied again)
             counts, own_counts = np.where(dead, 0, counts), (lambda a: a)
         t.main = _Run(own(keys[:k]), own(sums[:k]), own_counts(counts[:k]), indexed=True, last=lm)
-        t.recent = _Run(own(keys[k:]), own(sums[k:]), own_counts(counts[k:]), last=lr)
+        t.recent = _Run(own(keys[k:]), own(sums[k:]), own_counts(counts[k:]), indexed=True, last=lr, lazy=True)
         t.sum_a, t.sum_w = float(state.sum_of_averages), float(state.sum_of_weights)
         if last is not None:
             live = last[~dead]
@@ -664,16 +679,18 @@ class EpisodicMemory:
 
         ``b`` is ``c_bar`` (the paper), or ``baseline`` where given.
         """
-        q = np.ascontiguousarray(keys, dtype=np.uint64)
-        span = self.return_range
-        k = kernels() if q.shape[0] >= _COMPILED_FROM and span != 0.0 else None
+        # (the replay buffers call this once per sampled batch: attribute reads rather than properties)
+        q = keys if type(keys) is np.ndarray and keys.dtype == np.uint64 else np.asarray(keys, dtype=np.uint64)
+        q = q if q.flags.c_contiguous else np.ascontiguousarray(q)
+        span = self.g_max - self.g_min if self.g_max > self.g_min else 0.0  # return_range
+        t = self._tables[-1]
+        k = _compiled(q.shape[0], t.main.keys.shape[0] + t.recent.keys.shape[0]) if span != 0.0 else None
         if k is None:
             s, c, found = self._find(q)
             if span == 0.0 or not found.any():
                 return np.zeros(found.shape[0]), found
             b = self.mean_score if baseline is None else baseline
             return np.where(found, epsilon * (self._scores(s, c, found) - b), 0.0), found
-        t = self._tables[-1]
         b = self._mean_score(t) if baseline is None else baseline
         out, found = np.empty(q.shape[0]), np.empty(q.shape[0], bool)
         k.table_deltas(q, *t.main.kernel_args(), *t.recent.kernel_args(), self.prior, self.g_mean, self.g_min, span,
