@@ -421,7 +421,9 @@ def main() -> None:
     if args.lookups_only:
         lookups = measure_lookups()
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        machine = f"{platform.machine()}, {platform.processor() or 'cpu'}, {os.cpu_count()} cores"
+        from necsa.experiments.run import _cpu_model
+
+        machine = f"{_cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}, numpy {np.__version__}"
         args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "machine": machine, "lookups": lookups},
                                        indent=2))  # fmt: skip
         print_lookups(lookups)

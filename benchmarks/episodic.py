@@ -344,6 +344,7 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
 
     from necsa.experiments.config import TrainConfig
     from necsa.experiments.learners import HookedDDPG, HookedTD3
+    from necsa.experiments.methods import gem as gem_module
     from necsa.experiments.methods.emac import EmacMethod
     from necsa.experiments.methods.gem import GemMethod
     from necsa.experiments.methods.necsa_critic import NecsaCriticMethod
@@ -392,7 +393,7 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
                         commit.append(time.perf_counter() - t0)
             models[name] = (model, commit)
         times: dict = {k: [] for k in models}
-        refresh = []
+        refresh, refresh_one_pass = [], []
         for _ in range(3):  # interleaved rounds
             for name, (model, _) in models.items():
                 t0 = time.perf_counter()
@@ -402,6 +403,11 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
                     t1 = time.perf_counter()
                     model.replay_buffer.refresh(model._state_values)
                     refresh.append(time.perf_counter() - t1)
+                    blocks, gem_module.FORWARD_BLOCK = gem_module.FORWARD_BLOCK, gem_module.REFRESH_CHUNK
+                    t1 = time.perf_counter()  # the same refresh in passes of 16k states (before 2026-12-22)
+                    model.replay_buffer.refresh(model._state_values)
+                    refresh_one_pass.append(time.perf_counter() - t1)
+                    gem_module.FORWARD_BLOCK = blocks
                 else:
                     model.train(gradient_steps=steps // 3, batch_size=model.batch_size)
                     times[name].append((time.perf_counter() - t0) / (steps // 3))
@@ -416,6 +422,7 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
                 out["sizes"][n][key] = float(np.median(models[name][1]))
         if refresh:
             out["sizes"][n]["gem_refresh_seconds"] = float(np.median(refresh))
+            out["sizes"][n]["gem_refresh_seconds_16k_passes"] = float(np.median(refresh_one_pass))
             flops = n * _gem_flops_per_state(obs_dim, act_dim)  # the target actor and four critics, per state
             rate = _sgemm_rate()
             out["sizes"][n]["gem_refresh_gflop"] = flops / 1e9

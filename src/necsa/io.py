@@ -23,6 +23,7 @@ is a one-line error, never a reader blocked forever or reading without end.
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import re
@@ -34,8 +35,8 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_savez", "check_target", "is_leftover", "open_regular", "read_bytes", "read_text",
-           "remove_leftovers", "synced_write"]  # fmt: skip
+__all__ = ["atomic_write", "atomic_savez", "check_reachable", "check_target", "is_leftover", "open_regular",
+           "read_bytes", "read_text", "remove_leftovers", "synced_write"]  # fmt: skip
 
 Data = bytes | str | Callable[[BinaryIO], None]
 
@@ -163,6 +164,21 @@ def atomic_write(path: str | os.PathLike, data: Data) -> Path:
         _remove(tmp)
         raise
     return shown
+
+
+def check_reachable(path: str | os.PathLike, flag: str) -> None:
+    """Refuse, naming ``flag``, a path that a link makes unreachable: a loop of links on the way, or a
+    link at the path itself whose target is missing (``mkdir`` would then say "File exists")."""
+    p = os.fspath(path)
+    try:
+        os.stat(p)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise ValueError(f"{flag} {p}: a loop of symbolic links on the way to it: remove the link or give "
+                             f"another {flag}") from None  # fmt: skip
+        if e.errno == errno.ENOENT and os.path.islink(p):
+            raise ValueError(f"{flag} {p} is a symbolic link to {os.readlink(p)!r}, which does not exist: create "
+                             f"the target, remove the link or give another {flag}") from None  # fmt: skip
 
 
 _LEFTOVER = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")  # atomic_write's temporary file (tempfile.mkstemp's names)

@@ -238,7 +238,7 @@ def test_resume_overrides_are_checked_like_new_settings(two_checkpoints, tmp_pat
     for bad in ("0", "-3"):
         proc = run_cli(["train", "--resume", str(run), "--threads", bad, "--quiet"], tmp_path)
         assert_refused(proc, f"--threads {bad}")
-        assert "--threads must be >= 1" in proc.stderr
+        assert "--threads must be in [1, 256]" in proc.stderr
 
 
 # ----------------------------------------------------------------------------------------- numbers
@@ -563,3 +563,120 @@ def test_a_writers_leftover_temporary_file_neither_blocks_nor_stays(tmp_path):
     (other / "notes.txt").write_text("mine\n")
     assert main([*TRAIN_OK, *TINY, "--steps", "300", "--no-necsa", "--out", str(other)]) == 2
     assert (other / ".run.json.abcdefgh.tmp").is_symlink() and (other / "notes.txt").exists()
+
+
+# ----------------------------------------------------------------------------------------- sweeps across methods
+def _expand(tmp_path, **kw):
+    from necsa.experiments.sweep import expand
+
+    kw.setdefault("envs", ["InvertedPendulum-v5"])
+    return expand(tmp_path / "S", **kw)
+
+
+def test_a_fixed_method_setting_goes_to_its_methods_runs_only(tmp_path):
+    """Red-team D35: TOML ``method = ["emac", "none"]`` with ``[fixed] emac_alpha = 0.5`` was refused
+    ("belongs to --method emac, not to this --method none run"); a fixed setting that no method of the
+    sweep reads is refused by name, as a crossed one is."""
+    runs = {c.method: c for c in _expand(tmp_path, methods=["emac", "none"], emac_alpha=0.5)}
+    assert runs["emac"].emac_alpha == 0.5 and runs["none"].emac_alpha is None
+    with pytest.raises(ValueError, match=r"setting emac_k: no method of this sweep reads it \(--method emac does\)"):
+        _expand(tmp_path, methods=["necsa", "none"], emac_k=3)
+
+
+def test_a_setting_both_crossed_and_fixed_and_a_repeated_method_are_refused(tmp_path):
+    """Red-team D37: ``[set]`` silently won over ``[fixed]``, and ``method = ["emac", "emac"]`` collapsed."""
+    with pytest.raises(ValueError, match="learning_starts: both crossed"):
+        _expand(tmp_path, methods=["none"], grid={"learning_starts": [100, 200]}, learning_starts=300)
+    with pytest.raises(ValueError, match="--method emac given twice"):
+        _expand(tmp_path, methods=["emac", "emac"])
+    with pytest.raises(ValueError, match="--env InvertedPendulum-v5 given twice"):
+        _expand(tmp_path, envs=["InvertedPendulum-v5"] * 2, methods=["none"])
+
+
+def test_a_sweep_over_backbones_leaves_out_the_pairs_a_method_cannot_run(tmp_path, caplog):
+    """Red-team D36: ``method = ["gem", "necsa"]`` with ``algo = ["td3", "ddpg"]`` was refused whole."""
+    runs = _expand(tmp_path, methods=["gem", "necsa"], algos=["td3", "ddpg"])
+    assert sorted(c.tag for c in runs) == ["gem-td3", "necsa-ddpg", "necsa-td3"]
+    assert "not run (the method does not run on that backbone): gem on ddpg" in caplog.text
+    with pytest.raises(ValueError, match="--method gem runs on td3, and this sweep's --algo is ddpg"):
+        _expand(tmp_path, methods=["gem", "necsa"], algos=["ddpg"])
+
+
+def test_the_plain_backbone_runs_on_every_backbone_the_sweeps_methods_use(tmp_path):
+    """Red-team D38: ``--method emac none`` made EMAC-DDPG and TD3, so EMAC had no baseline."""
+    assert sorted(c.tag for c in _expand(tmp_path, methods=["emac", "none"])) == ["ddpg", "emac-ddpg"]
+    tags = sorted(c.tag for c in _expand(tmp_path, methods=["emac", "necsa", "none"]))
+    assert tags == ["ddpg", "emac-ddpg", "necsa-td3", "td3"]
+    assert [c.tag for c in _expand(tmp_path, methods=["none"])] == ["td3"]
+
+
+def test_a_run_another_sweep_finished_meanwhile_counts_as_finished(tmp_path, monkeypatch):
+    """Red-team D32: of two identical sweeps, the second ended rc 1 ("1 busy") though the other had
+    finished that run by then, and a worker's ``skipped`` was counted as ``finished``."""
+    import necsa.experiments.sweep as sweep
+
+    configs = _expand(tmp_path, methods=["none"], steps=300, learning_starts=300, eval_every=300, eval_episodes=1,
+                      hidden_sizes=(16,))  # fmt: skip
+    other = tmp_path / "other"
+    assert (
+        main([*TRAIN_OK, *TINY, "--steps", "300", "--learning-starts", "300", "--no-necsa", "--out", str(other)]) == 0
+    )
+
+    def another_process_trains_it(todo, workers, status, bar, show):
+        for c in todo:  # locked by the other sweep when this one tried; finished by it since
+            status[c.out] = "busy"
+            shutil.copytree(other, c.run_dir, dirs_exist_ok=True)
+
+    monkeypatch.setattr(sweep, "_run_local", another_process_trains_it)
+    result = sweep.run_sweep(configs, workers=1, progress=False)
+    assert result.failed == [] and str(result) == "1 skipped"
+    assert sweep._EXIT_STATUS[4] == "skipped" and sweep._EXIT_STATUS[0] == "finished"
+
+
+# ----------------------------------------------------------------------------------------- reports
+def test_a_report_says_when_the_runs_of_a_task_had_different_budgets():
+    """Red-team D48: runs of 3000 and 1500 steps were compared side by side with no word."""
+    from types import SimpleNamespace
+
+    from necsa.experiments.report import budget_note
+
+    run = lambda label, steps: SimpleNamespace(env="Hopper-v5", label=label, config={"steps": steps}, unit="step")  # noqa: E731
+    assert budget_note([run("TD3", 3000), run("NECSA-TD3", 3000)]) == ""
+    note = budget_note([run("TD3", 3000), run("DDPG", 1500), run("NECSA-TD3", 1500)])
+    assert "Budgets differ within a task" in note and "Hopper-v5: DDPG 1500, NECSA-TD3 1500, TD3 3000" in note
+
+
+@pytest.mark.parametrize("damage", ["eval.csv cut mid-row", "config.json cut"])
+def test_a_damaged_finished_run_is_left_out_of_the_report_not_the_report_stopped(finished_run, tmp_path, damage):
+    """Red-team D51: one finished run with a cut eval.csv or config.json stopped the whole report, while a
+    damaged summary.json only left its run out. Now every damaged file leaves its run out, said so."""
+    from necsa.experiments.report import write_report
+
+    bad = finished_run.parent / "r1"
+    shutil.copytree(finished_run, bad)
+    name = damage.split()[0]
+    text = (bad / name).read_text()
+    (bad / name).write_text(text[: len(text) - 7] if name == "eval.csv" else text[:300])
+    left: list = []
+    report = write_report(finished_run.parent, tmp_path / "rep", reps=50, on_skip=lambda d, why: left.append((d, why)))
+    assert report["runs"] == 1 and [d.name for d, _ in left] == ["r1"]
+    assert "a damaged file" in left[0][1] and "restore it or remove the run" in left[0][1]
+
+
+# ----------------------------------------------------------------------------------------- links
+def test_a_loop_of_links_or_a_link_to_nowhere_at_out_is_one_clear_error(tmp_path, capsys):
+    """Red-team D60: ``ln -s loopA loopA; train --out loopA`` said ``[Errno 17] File exists``, ``--out
+    loopA/sub`` ``[Errno 40] Too many levels of symbolic links``, and the sweep drew its bar first."""
+    loop, dangling = tmp_path / "loopA", tmp_path / "dangling"
+    loop.symlink_to(loop)
+    dangling.symlink_to(tmp_path / "nowhere")
+    for out in (loop, loop / "sub", dangling):
+        assert main([*TRAIN_OK, *TINY, "--no-necsa", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "a loop of symbolic links" in err or "which does not exist" in err
+        assert "Errno" not in err
+    assert main(["sweep", "--env", "InvertedPendulum-v5", "--method", "none", "--out", str(loop), "--quiet"]) == 2
+    captured = capsys.readouterr()
+    assert "a loop of symbolic links" in captured.err and "sweep of" not in captured.err + captured.out
+    assert main(["report", str(tmp_path), "--out", str(loop / "rep")]) == 2
+    assert "a loop of symbolic links" in capsys.readouterr().err

@@ -20,7 +20,7 @@ from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments import registry
 from necsa.experiments.envs import is_atari, is_dmc
 from necsa.experiments.presets import drqv2_settings, get_preset
-from necsa.io import read_text
+from necsa.io import check_reachable, read_text
 
 __all__ = [
     "ALGOS",
@@ -160,6 +160,8 @@ class TrainConfig:
     def validate(self) -> None:
         """Check the settings before anything is trained; messages say what to change."""
         self._check_types()
+        if self.out:
+            check_reachable(self.out, "--out")  # a loop of links, a link to nowhere: said before the progress bar
         entry, algo = registry.method(self.method), registry.backbone(self.algo or entry_default(self.method))
         if algo.name not in entry.algos:
             raise ValueError(f"--method {self.method} runs on {' or '.join(entry.algos)}, not --algo {algo.name}")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -42,7 +43,9 @@ from necsa.experiments.train import (
     settings_diff,
     train_locked,
 )
-from necsa.io import atomic_write, open_regular
+from necsa.io import atomic_write, check_reachable, open_regular
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "SWEEP_FIXED",
@@ -267,28 +270,40 @@ def expand(
     A method's own settings are crossed for its runs only (a baseline is shared by NECSA's settings).
     Every config is validated here, so a bad value fails before any run starts.
     """
+    check_reachable(out, "--out")
     for m in methods:
         registry.method(m)  # an unknown method fails here, naming the known ones
+    for what, given in (("--env", envs), ("--algo", algos or ()), ("--method", methods)):
+        twice = sorted({v for v in given if list(given).count(v) > 1})
+        if twice:  # (as --seeds 0,0 is): a repeat would collapse into one run, silently
+            raise ValueError(f"{what} {' '.join(map(str, twice))} given twice: give each once")
     grid = dict(grid or {})
+    both = sorted(set(grid) & set(fixed))
+    if both:
+        raise ValueError(f"{', '.join(both)}: both crossed (--set / [set]) and fixed (a flag / [fixed]): give one")
     for k in list(grid):
         check_setting_name(k, f"--set {k}")
     for k in fixed:
         check_setting_name(k, f"setting {k}", fixed=True)
     read = {k for m in methods for k in registry.method(m).settings}
-    unread = sorted(k for k in grid if k in _METHOD_SETTINGS and k not in read)
-    if unread:  # it would be crossed for no run, silently
-        owners = {k: [m.name for m in registry.METHODS.values() if k in m.settings] for k in unread}
-        raise ValueError(
-            "; ".join(f"--set {k}: no method of this sweep reads it (--method {' or '.join(owners[k])} does)"
-                      for k in unread) + f": add the method, or drop the setting (methods: {', '.join(methods)})"
-        )  # fmt: skip
+    for how, given in (("--set", grid), ("setting", fixed)):
+        unread = sorted(k for k in given if k in _METHOD_SETTINGS and k not in read)
+        if unread:  # it would be used by no run, silently
+            owners = {k: [m.name for m in registry.METHODS.values() if k in m.settings] for k in unread}
+            raise ValueError(
+                "; ".join(f"{how} {k}: no method of this sweep reads it (--method {' or '.join(owners[k])} does)"
+                          for k in unread) + f": add the method, or drop the setting (methods: {', '.join(methods)})"
+            )  # fmt: skip
+    pairs = _method_backbones(methods, algos)
     names = sorted(grid)
     configs: dict[str, TrainConfig] = {}
-    for env, algo in itertools.product(envs, algos or [None]):
+    for env in envs:
         for values in itertools.product(*(grid[k] for k in names)):
-            for seed, m in itertools.product(seeds, methods):
+            for seed, (m, algo) in itertools.product(seeds, pairs):
                 own = set(registry.method(m).settings)
-                settings = dict(fixed, env=env, algo=algo, seed=seed, method=m)
+                # a method's own settings (crossed or fixed) go to its runs only; the others to every run
+                settings = {k: v for k, v in fixed.items() if k in own or k not in _METHOD_SETTINGS}
+                settings.update(env=env, algo=algo, seed=seed, method=m)
                 settings.update(
                     {k: v for k, v in zip(names, values, strict=True) if k in own or k not in _METHOD_SETTINGS}
                 )
@@ -298,6 +313,31 @@ def expand(
                 configs.setdefault(name, config)  # a baseline is shared by the methods' settings
     check_buildable(configs.values())
     return list(configs.values())
+
+
+def _method_backbones(methods: Sequence[str], algos: Sequence[str] | None) -> list[tuple[str, str | None]]:
+    """The (method, backbone) pairs of a sweep.
+
+    With ``algos``, every method on every backbone it runs on; a pair it cannot run (GEM on DDPG) is
+    left out with a warning, and a method left with no backbone is refused. Without, each method on its
+    own backbone (the registry's ``default_algo``), and the plain backbone (``none``) on each backbone
+    the sweep's other methods use, so that every method has its baseline (EMAC-DDPG beside DDPG).
+    """
+    if not algos:
+        others = sorted({registry.method(m).default_algo for m in methods if m != "none"})
+        return [(m, a) for m in methods for a in (others if m == "none" and others else [None])]
+    pairs, left_out = [], []
+    for m in methods:
+        runs_on = registry.method(m).algos
+        ok = [a for a in algos if registry.backbone(a).name in runs_on]
+        if not ok:
+            raise ValueError(f"--method {m} runs on {' or '.join(runs_on)}, and this sweep's --algo is "
+                             f"{' '.join(algos)}: add one of them, or drop the method")  # fmt: skip
+        pairs += [(m, a) for a in ok]
+        left_out += [f"{m} on {a}" for a in algos if a not in ok]
+    if left_out:
+        log.warning("not run (the method does not run on that backbone): %s", ", ".join(left_out))
+    return pairs
 
 
 def check_buildable(configs: Iterable[TrainConfig]) -> None:
@@ -484,11 +524,18 @@ def run_sweep(
             _run_local(todo, workers, status, bar, show)
         else:
             _run_ray(todo, workers, ray_address, status, bar, show)
+        for c in todo:  # a run another process was training may have finished since, as asked: not a failure
+            if status.get(c.out) == "busy" and finished_as_asked(c):
+                status[c.out] = "skipped"
     finally:
         shown[0] = None  # the last counts and steps, whatever changed last
         show(0)
         bar.close()
     return SweepResult({c.out: status.get(c.out, "not run") for c in configs})
+
+
+# a local run's exit code -> its status (1 and others: failed)
+_EXIT_STATUS = {0: "finished", 3: "busy", 4: "skipped"}
 
 
 def _run_local(todo, workers, status, bar, show) -> None:
@@ -512,8 +559,8 @@ def _run_local(todo, workers, status, bar, show) -> None:
             for proc in [p for p in running if p.poll() is not None]:
                 c, log = running.pop(proc)
                 log.close()
-                status[c.out] = {0: "finished", 3: "busy"}.get(proc.returncode, "failed")
-                if proc.returncode not in (0, 3) and not (c.run_dir / "error.txt").exists():
+                status[c.out] = _EXIT_STATUS.get(proc.returncode, "failed")
+                if proc.returncode not in _EXIT_STATUS and not (c.run_dir / "error.txt").exists():
                     why = f"the run's process exited with code {proc.returncode}; see log.txt\n"
                     atomic_write(c.run_dir / "error.txt", why)
     finally:
@@ -565,7 +612,7 @@ def _worker_main(argv: list[str]) -> int:
 
     show_messages()  # into the run's log.txt, as under necsa train
     status = run_one(_config_from_json(argv[0]))
-    return {"finished": 0, "skipped": 0, "busy": 3}.get(status, 1)
+    return {v: k for k, v in _EXIT_STATUS.items()}.get(status, 1)
 
 
 if __name__ == "__main__":

@@ -48,7 +48,7 @@ from necsa.experiments.report.statistics import (
     wider_task_sets,
 )
 from necsa.experiments.report.tables import aggregates_markdown, diagnostics_table, markdown_table, pm
-from necsa.io import atomic_write, read_text
+from necsa.io import atomic_write, check_reachable, read_text
 
 __all__ = [
     "DIAGNOSTICS",
@@ -138,6 +138,7 @@ def write_report(
     (``TD3``): the probabilities of improvement are of every other method against it (default: of
     each method on a backbone against the plain backbone). ``on_skip(directory, why)`` hears of each
     run directory the report does not read (see :func:`load_runs`)."""
+    check_reachable(out, "--out")  # before the runs are read
     runs = load_runs(root, include_unfinished=include_unfinished, on_skip=on_skip)
     compare = comparisons(runs, against)  # a bad --against fails before anything is written
     if not isinstance(root, str | os.PathLike):
@@ -151,6 +152,24 @@ def write_report(
     finally:
         shutil.rmtree(out, ignore_errors=True)
     return report
+
+
+def budget_note(runs) -> str:
+    """A warning, in the report, where the runs of one task were trained for different budgets (their
+    final returns and curves are then compared side by side at different numbers of steps); "" if not."""
+    per_task: dict[str, dict[str, set[int]]] = {}
+    for r in runs:
+        per_task.setdefault(r.env, {}).setdefault(r.label, set()).add(int(r.config["steps"]))
+    differ = {e: m for e, m in per_task.items() if len({b for bs in m.values() for b in bs}) > 1}
+    if not differ:
+        return ""
+    parts = [
+        f"{e}: " + ", ".join(f"{label} {'/'.join(str(b) for b in sorted(bs))}" for label, bs in sorted(m.items()))
+        for e, m in sorted(differ.items())
+    ]
+    unit = runs[0].unit
+    return (f"**Budgets differ within a task** ({unit}s per run: {'; '.join(parts)}): each run's final return is "
+            f"at its own budget, so compare the curves at a common {unit} (`--at`).\n\n")  # fmt: skip
 
 
 def _publish(stage: Path, out: Path) -> None:
@@ -208,9 +227,12 @@ def _write_report(runs, root, compare, out: Path, at: list[int], normalize: str,
         "ablations": abl,
         "visit_density": density,
         "figures": [p.name for p in figures],
+        "budget_note": budget_note(runs) or None,
     }
     atomic_write(out / "report.json", json.dumps(report, indent=2))
     md = [f"# NECSA report: {root}\n\n", f"{len(runs)} runs. Returns are evaluation returns (mean over episodes).\n\n"]
+    if report["budget_note"]:
+        md.append(report["budget_note"])
     md.append(markdown_table(cells, at))
     md.append(_aggregates_markdown(main, normalize))
     left_out = {e: r["skipped"] for e, r in main["refs"].items() if "skipped" in r}

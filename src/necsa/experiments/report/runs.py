@@ -219,22 +219,27 @@ def load_runs(
             skip(d, "summary.json is damaged (not a JSON object): restore it, or delete it and read the run "
                     "with --include-unfinished")  # fmt: skip
             continue
-        rows = read_rows(d / "eval.csv", live=not finished) if (d / "eval.csv").exists() else []
-        if not rows:
-            skip(d, "no evaluation yet (eval.csv missing or empty)")
+        try:  # a damaged file leaves its run out, said so, as a damaged summary.json does (not the whole report)
+            rows = read_rows(d / "eval.csv", live=not finished) if (d / "eval.csv").exists() else []
+            if not rows:
+                skip(d, "no evaluation yet (eval.csv missing or empty)")
+                continue
+            config = _recorded_config(d)
+            visits = _recorded_visits(summary)
+            unit = "frame" if "frame" in rows[0] else "step"
+            random_return = math.nan
+            diagnostics: dict[str, float] = {}
+            if (d / "episodes.csv").exists():
+                starts = int(config.get("learning_starts", 0))
+                episodes = read_rows(d / "episodes.csv", live=not finished)
+                g = [float(r["raw_return"]) for r in episodes if int(r[unit]) <= starts]
+                random_return = float(np.mean(g)) if g else math.nan
+                if config["method"] == "necsa":
+                    diagnostics = episode_diagnostics([r for r in episodes if int(r[unit]) > starts])
+        except (ValueError, KeyError) as e:
+            why = str(e).replace(str(d) + "/", "").replace(str(d), "the run")
+            skip(d, f"a damaged file ({why}): restore it or remove the run")
             continue
-        config = _recorded_config(d)
-        visits = _recorded_visits(summary)
-        unit = "frame" if "frame" in rows[0] else "step"
-        random_return = math.nan
-        diagnostics: dict[str, float] = {}
-        if (d / "episodes.csv").exists():
-            starts = int(config.get("learning_starts", 0))
-            episodes = read_rows(d / "episodes.csv", live=not finished)
-            g = [float(r["raw_return"]) for r in episodes if int(r[unit]) <= starts]
-            random_return = float(np.mean(g)) if g else math.nan
-            if config["method"] == "necsa":
-                diagnostics = episode_diagnostics([r for r in episodes if int(r[unit]) > starts])
         runs.append(
             Run(
                 path=d,
