@@ -680,3 +680,17 @@ def test_a_loop_of_links_or_a_link_to_nowhere_at_out_is_one_clear_error(tmp_path
     assert "a loop of symbolic links" in captured.err and "sweep of" not in captured.err + captured.out
     assert main(["report", str(tmp_path), "--out", str(loop / "rep")]) == 2
     assert "a loop of symbolic links" in capsys.readouterr().err
+
+
+def test_a_report_replaces_a_linked_report_file_never_writes_through_it(finished_run, tmp_path):
+    """Red-team D55: ``O/report.md`` a link to another file: the report replaces the link (each file is
+    moved into place by a rename), the file it pointed to is untouched."""
+    from necsa.experiments.report import write_report
+
+    out, victim = tmp_path / "O", tmp_path / "victim_r.md"
+    out.mkdir()
+    victim.write_text("mine\n")
+    (out / "report.md").symlink_to(victim)
+    write_report(finished_run.parent, out, reps=50)
+    assert victim.read_text() == "mine\n"
+    assert not (out / "report.md").is_symlink() and (out / "report.md").read_text().startswith("# NECSA report")
