@@ -213,15 +213,20 @@ def count_rows(path: Path) -> int:
 
 def _versions() -> dict[str, str]:
     """The versions a run was made with (``config.json``)."""
+    from importlib import metadata
+
     import gymnasium
     import torch
 
     out = {"necsa": __version__, "python": platform.python_version(), "numpy": np.__version__}
     out.update(torch=torch.__version__, gymnasium=gymnasium.__version__)
-    for name in ("stable_baselines3", "tianshou", "dm_control", "mujoco", "ale_py"):
+    # from the installed distributions' metadata: importing tianshou or dm_control only to read a version
+    # cost every run about 2 s (they import numba, absl...)
+    for name, dist in (("stable_baselines3", "stable-baselines3"), ("tianshou", "tianshou"),
+                       ("dm_control", "dm-control"), ("mujoco", "mujoco"), ("ale_py", "ale-py")):  # fmt: skip
         try:
-            out[name] = __import__(name).__version__
-        except (ImportError, AttributeError):
+            out[name] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
             pass
     out["cpu"] = _cpu_model()  # floating point differs between CPUs: a seed reproduces a run on the same kind
     return out
