@@ -31,7 +31,7 @@ import numpy as np
 
 from necsa import Necsa
 from necsa.experiments.envs import make_env
-from necsa.experiments.presets import PRESETS
+from necsa.experiments.methods.presets import PRESETS
 from necsa.experiments.train import TrainConfig, build_core
 
 MUJOCO = [t for t in PRESETS if not t.startswith("ALE/")]

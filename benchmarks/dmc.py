@@ -39,7 +39,7 @@ PAPER_TASKS = ["cartpole-balance", "hopper-stand", "walker-walk"]
 def render_fps(frames: int = 200) -> dict:
     """84x84 frames per second of cartpole's camera 0, MuJoCo's default scene and the fast one (dmc.py)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from necsa.experiments.dmc import make_dmc_env
+    from necsa.experiments.envs.dmc import make_dmc_env
 
     out = {}
     for render in ("exact", "fast"):

@@ -37,8 +37,8 @@ def collect(task: str, episodes: int, seed: int, policy: str | None) -> tuple[li
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
-    from necsa.experiments.dmc import make_dmc_env
-    from necsa.experiments.drqv2 import Actor, Encoder
+    from necsa.experiments.backbones.drqv2 import Actor, Encoder
+    from necsa.experiments.envs.dmc import make_dmc_env
 
     torch.manual_seed(seed)
     env = make_dmc_env(f"dm_control/{task}-v0")

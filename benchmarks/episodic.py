@@ -342,8 +342,8 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
     import numpy as np
     import torch
 
+    from necsa.experiments.backbones.learners import HookedDDPG, HookedTD3
     from necsa.experiments.config import TrainConfig
-    from necsa.experiments.learners import HookedDDPG, HookedTD3
     from necsa.experiments.methods import gem as gem_module
     from necsa.experiments.methods.emac import EmacMethod
     from necsa.experiments.methods.gem import GemMethod

@@ -13,7 +13,7 @@ from necsa.core import Necsa
 from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments.config import ALGOS, DEVICES, MEASURES, METHOD_NAMES, MODES, REVISIONS
 from necsa.experiments.methods.gem import PAIRINGS
-from necsa.experiments.presets import DRQV2_SCHEDULES
+from necsa.experiments.methods.presets import DRQV2_SCHEDULES
 from necsa.io import open_regular
 from necsa.logs import show_messages
 

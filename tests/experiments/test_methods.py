@@ -153,7 +153,7 @@ def test_hooked_learners_equal_sb3_step_for_step(algo):
     import torch
     from stable_baselines3 import DDPG, TD3
 
-    from necsa.experiments.learners import HookedDDPG, HookedTD3
+    from necsa.experiments.backbones.learners import HookedDDPG, HookedTD3
 
     torch.set_num_threads(1)
     ours, theirs = (HookedTD3, TD3) if algo == "td3" else (HookedDDPG, DDPG)
@@ -282,7 +282,7 @@ def test_emac_run_fills_its_memory_and_resumes_identically(tmp_path):
 
 
 def test_timeout_terminal_stores_truncations_as_terminal(tmp_path):
-    from necsa.experiments.sb3 import SB3Backbone
+    from necsa.experiments.backbones.sb3 import SB3Backbone
 
     for flag in (False, True):
         config = TrainConfig(**dict(EMAC_SMALL, timeout_terminal=flag), out=str(tmp_path)).resolved()
@@ -459,8 +459,8 @@ def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path
     kept as the agent acted, the raw rewards) and trains on what comes back; Rainbow takes its buffer
     from the method."""
     pytest.importorskip("dm_control")
-    from necsa.experiments.drqv2 import FEATURE_DIM
-    from tests.experiments.test_drqv2 import keep_backbone
+    from necsa.experiments.backbones.drqv2 import FEATURE_DIM
+    from tests.experiments.backbones.test_drqv2 import keep_backbone
 
     seen = keep_backbone(monkeypatch)
     config = TrainConfig(env="dm_control/cartpole-balance-v0", method="halved", steps=2000, learning_starts=2000,

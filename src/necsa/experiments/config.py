@@ -19,7 +19,7 @@ from typing import Any, Literal
 from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments import registry
 from necsa.experiments.envs import is_atari, is_dmc
-from necsa.experiments.presets import drqv2_settings, get_preset
+from necsa.experiments.methods.presets import drqv2_settings, get_preset
 from necsa.io import check_reachable, read_text
 
 __all__ = [
@@ -257,7 +257,7 @@ class TrainConfig:
     def _check_drqv2_frames(self) -> None:
         """DrQ-v2 counts frames, ``ACTION_REPEAT`` per agent step, and its first update samples
         ``n_steps``-step transitions: the random start steps must hold one."""
-        from necsa.experiments.dmc import ACTION_REPEAT
+        from necsa.experiments.envs.dmc import ACTION_REPEAT
 
         for name in ("train_freq", "learning_starts"):
             v = getattr(self, name)

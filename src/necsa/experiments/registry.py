@@ -82,16 +82,16 @@ BACKBONES: dict[str, BackboneEntry] = {
     e.name: e
     for e in (
         # the authors' TD3 for MuJoCo (SPEC section 8); DDPG with the same settings
-        BackboneEntry("td3", "TD3", "necsa.experiments.sb3:SB3Backbone", "vector", _VECTOR),
-        BackboneEntry("ddpg", "DDPG", "necsa.experiments.sb3:SB3Backbone", "vector", _VECTOR),
+        BackboneEntry("td3", "TD3", "necsa.experiments.backbones.sb3:SB3Backbone", "vector", _VECTOR),
+        BackboneEntry("ddpg", "DDPG", "necsa.experiments.backbones.sb3:SB3Backbone", "vector", _VECTOR),
         # the authors' Atari settings (lr 1e-4, n-step 3, target update 500, batch 32, buffer 100k) with one
         # update every 4 env steps (Nature DQN); epsilon 1 -> 0.05 over min(1M, steps / 10) steps (config.py)
-        BackboneEntry("dqn", "DQN", "necsa.experiments.sb3:SB3Backbone", "Atari",
+        BackboneEntry("dqn", "DQN", "necsa.experiments.backbones.sb3:SB3Backbone", "Atari",
                       dict(learning_rate=1e-4, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=4,
                            gradient_steps=1, n_steps=3, target_update=500, mode="hidden", tau=0.005,
                            hidden_sizes=(256, 256))),
         # Rainbow: the authors' lr 6.25e-5 and one update per 10 env steps (10 envs, 0.1 update per step)
-        BackboneEntry("rainbow", "Rainbow", "necsa.experiments.rainbow:RainbowBackbone", "Atari",
+        BackboneEntry("rainbow", "Rainbow", "necsa.experiments.backbones.rainbow:RainbowBackbone", "Atari",
                       dict(learning_rate=6.25e-5, batch_size=32, buffer_size=100_000, learning_starts=5_000,
                            train_freq=10, n_steps=3, target_update=500, mode="hidden", tau=0.005,
                            hidden_sizes=(256, 256))),
@@ -100,7 +100,7 @@ BACKBONES: dict[str, BackboneEntry] = {
         # the buffer holds 250k agent steps (500k frames: the paper's budget) as single 84x84 frames, 5.3 GB
         # when full; per task (presets.drqv2_settings) walker n-step 1 and batch 512, and the exploration std
         # 1 -> 0.1 over the frames of the task's difficulty under the schedule (official: 200k frames on easy tasks)
-        BackboneEntry("drqv2", "DrQ-v2", "necsa.experiments.drqv2:DrQv2Backbone", "DMControl",
+        BackboneEntry("drqv2", "DrQ-v2", "necsa.experiments.backbones.drqv2:DrQv2Backbone", "DMControl",
                       dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000,
                            train_freq=4, n_steps=3, mode="hidden", tau=0.01, hidden_sizes=(256, 256))),
     )

@@ -130,7 +130,7 @@ def test_alpha_zero_trains_as_the_backbone_step_for_step(algo):
     """alpha = 0: the same replay, the same loss and gradient bit for bit as SB3's plain learner."""
     from stable_baselines3 import DDPG, TD3
 
-    from necsa.experiments.learners import HookedDDPG, HookedTD3
+    from necsa.experiments.backbones.learners import HookedDDPG, HookedTD3
 
     torch.set_num_threads(1)
     params = []

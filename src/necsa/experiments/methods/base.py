@@ -31,8 +31,8 @@ if TYPE_CHECKING:
     import numpy as np
 
     from necsa.adapters.record import EpisodeRecord
+    from necsa.experiments.backbones.learners import LearnerHooks
     from necsa.experiments.config import TrainConfig
-    from necsa.experiments.learners import LearnerHooks
 
 __all__ = ["BufferMemoryMethod", "Method"]
 

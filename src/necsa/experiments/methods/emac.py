@@ -89,7 +89,7 @@ def memory_returns(rewards: np.ndarray, gamma: float = MC_GAMMA, horizon: int = 
 def emac_buffer_class() -> type:
     """``EmacReplayBuffer``, built on first use (it subclasses SB3's buffer: this module is imported
     without SB3 when a report resolves an EMAC run's settings)."""
-    from necsa.experiments.learners import WholeEpisodeReplayBuffer
+    from necsa.experiments.backbones.learners import WholeEpisodeReplayBuffer
 
     class EmacReplayBuffer(WholeEpisodeReplayBuffer):
         """Whole episodes, each entry with its memory key and return (their ``EpisodicReplayBuffer``).

@@ -165,7 +165,7 @@ def gem_critic_loss(q, y, pairing: str = "broadcast"):
 @functools.cache
 def gem_buffer_class() -> type:
     """``GemReplayBuffer``, built on first use (it subclasses SB3's buffer)."""
-    from necsa.experiments.learners import WholeEpisodeReplayBuffer
+    from necsa.experiments.backbones.learners import WholeEpisodeReplayBuffer
 
     class GemReplayBuffer(WholeEpisodeReplayBuffer):
         """Whole episodes, each entry with its two return estimates ``values`` (R_A, R_B).

@@ -23,7 +23,7 @@ from necsa import Necsa
 from necsa.adapters.features import HIDDEN_FEATURES
 from necsa.experiments.config import TrainConfig, parse_score_range
 from necsa.experiments.methods.base import Method
-from necsa.experiments.presets import get_preset
+from necsa.experiments.methods.presets import get_preset
 from necsa.io import atomic_write, read_text
 
 if TYPE_CHECKING:
@@ -152,7 +152,7 @@ def build_core(config: TrainConfig, env) -> Necsa:
                     target_hit_rate=config.target_hit_rate, capacity=config.memory_capacity,
                     calibration_steps=config.calibration_steps or 10_000, projection_rule=rule)  # fmt: skip
     if config.mode == "hidden" and config.algo == "drqv2":  # the actor trunk: 50 values in [-1, 1] (LayerNorm, Tanh)
-        from necsa.experiments.drqv2 import FEATURE_DIM
+        from necsa.experiments.backbones.drqv2 import FEATURE_DIM
 
         return Necsa(-np.ones(FEATURE_DIM), np.ones(FEATURE_DIM), **settings)
     if config.mode == "hidden":  # HiddenFeatures: 64 values in [0, 1]

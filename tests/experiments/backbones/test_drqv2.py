@@ -27,7 +27,7 @@ def read_csv(path):
 
 def keep_backbone(monkeypatch) -> dict:
     """``seen["backbone"]``: the DrQ-v2 backbone of the next run, kept for inspection after it trains."""
-    from necsa.experiments import drqv2
+    from necsa.experiments.backbones import drqv2
 
     seen = {}
     original = drqv2.DrQv2Backbone.train
@@ -41,7 +41,7 @@ def keep_backbone(monkeypatch) -> dict:
 
 
 def test_dmc_env_pixels_and_action_repeat():
-    from necsa.experiments.dmc import make_dmc_env
+    from necsa.experiments.envs.dmc import make_dmc_env
 
     env = make_dmc_env(TASK)
     obs, _ = env.reset(seed=0)
@@ -87,7 +87,7 @@ def test_necsa_drqv2_run_revises_the_buffer_as_a_replayed_core(tmp_path, monkeyp
 
 
 def test_baseline_drqv2_run_learns_and_revises_nothing(tmp_path, monkeypatch):
-    from necsa.experiments.drqv2 import DrQv2Backbone
+    from necsa.experiments.backbones.drqv2 import DrQv2Backbone
 
     updates = []
     update = DrQv2Backbone.update
@@ -142,7 +142,7 @@ def test_random_shift_keeps_the_shape_and_moves_within_the_pad():
     """DrQ's augmentation: each image shifted by up to 4 pixels, edges replicated; a non-square image is an error."""
     import torch
 
-    from necsa.experiments.drqv2 import random_shift
+    from necsa.experiments.backbones.drqv2 import random_shift
 
     torch.manual_seed(0)
     x = torch.arange(2 * 3 * 12 * 12, dtype=torch.float32).reshape(2, 3, 12, 12)

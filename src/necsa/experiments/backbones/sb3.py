@@ -63,7 +63,7 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
     from stable_baselines3 import DQN
     from stable_baselines3.common.noise import NormalActionNoise
 
-    from necsa.experiments.learners import HookedDDPG, HookedTD3
+    from necsa.experiments.backbones.learners import HookedDDPG, HookedTD3
 
     kwargs = dict(
         learning_rate=config.learning_rate,

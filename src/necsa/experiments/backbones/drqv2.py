@@ -39,7 +39,7 @@ from torch import nn
 
 from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import load_npz, load_torch, set_torch_rng_state, torch_rng_state
-from necsa.experiments.dmc import ACTION_REPEAT, FRAMES, dmc_state, make_dmc_env, set_dmc_state
+from necsa.experiments.envs.dmc import ACTION_REPEAT, FRAMES, dmc_state, make_dmc_env, set_dmc_state
 from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:

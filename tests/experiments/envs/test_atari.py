@@ -14,7 +14,7 @@ import torch  # noqa: E402
 from necsa import Necsa  # noqa: E402
 from necsa.adapters.features import HiddenFeatures  # noqa: E402
 from necsa.cli import main  # noqa: E402
-from necsa.experiments.atari import make_atari_env  # noqa: E402
+from necsa.experiments.envs.atari import make_atari_env  # noqa: E402
 from necsa.experiments.report import write_report  # noqa: E402
 from necsa.experiments.train import TrainConfig, build_core, train  # noqa: E402
 from tests.experiments.test_train import kill_after_first_checkpoint, read_csv, same_policy, tb_scalars  # noqa: E402

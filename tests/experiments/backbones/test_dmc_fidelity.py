@@ -123,7 +123,7 @@ def test_cuda_generator_states_go_into_checkpoints(monkeypatch):
 def test_drqv2_abstracts_act_time_features(tmp_path, monkeypatch):
     """NECSA gets each step's features as computed when the agent acted (not recomputed at the end)."""
     pytest.importorskip("dm_control")
-    from necsa.experiments import drqv2
+    from necsa.experiments.backbones import drqv2
     from necsa.experiments.train import train
 
     acted, processed = [], []

@@ -3,7 +3,7 @@ Atari preprocessed (``atari.py``), DMControl from pixels (``dmc.py``)."""
 
 from __future__ import annotations
 
-from necsa.experiments.atari import is_atari, make_atari_env
+from necsa.experiments.envs.atari import is_atari, make_atari_env
 
 __all__ = ["check_env_id", "check_vector_spaces", "is_atari", "is_dmc", "make_env"]
 
@@ -20,7 +20,7 @@ def make_env(env_id: str, training: bool = True):
     if is_atari(env_id):
         return make_atari_env(env_id, training)
     if is_dmc(env_id):
-        from necsa.experiments.dmc import make_dmc_env
+        from necsa.experiments.envs.dmc import make_dmc_env
 
         return make_dmc_env(env_id)
     try:
@@ -55,7 +55,7 @@ def check_env_id(env_id: str) -> None:
         import ale_py
         import gymnasium as gym
 
-        from necsa.experiments.atari import ATARI_GAMES
+        from necsa.experiments.envs.atari import ATARI_GAMES
 
         gym.register_envs(ale_py)
         try:
@@ -64,6 +64,6 @@ def check_env_id(env_id: str) -> None:
             games = ", ".join(f"ALE/{g}-v5" for g in ATARI_GAMES)
             raise ValueError(f"unknown Atari game {env_id!r} ({e}); the paper's games: {games}") from None
     elif is_dmc(env_id):
-        from necsa.experiments.dmc import check_dmc_id
+        from necsa.experiments.envs.dmc import check_dmc_id
 
         check_dmc_id(env_id)
