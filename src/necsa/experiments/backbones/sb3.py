@@ -143,16 +143,44 @@ def _cuda() -> bool:
     return torch.cuda.is_available()
 
 
-def _optimizers(policy) -> dict[str, Any]:
-    """The optimizers of an SB3 policy: actor and critic (TD3, DDPG) or the Q-network's (DQN)."""
-    found = {}
-    for name in ("actor", "critic"):
-        part = getattr(policy, name, None)
-        if part is not None and getattr(part, "optimizer", None) is not None:
-            found[name] = part.optimizer
-    if getattr(policy, "optimizer", None) is not None:
-        found["policy"] = policy.optimizer
-    return found
+# the keys under which checkpoints written before the algorithms' own declaration was used kept them
+_LEGACY_KEYS = {"actor.optimizer": "optimizer/actor", "critic.optimizer": "optimizer/critic",
+                "policy.optimizer": "optimizer/policy"}  # fmt: skip
+
+
+def _attr(model, dotted: str):
+    for part in dotted.split("."):
+        model = getattr(model, part)
+    return model
+
+
+def torch_state(model) -> dict[str, Any]:
+    """What an SB3 algorithm declares it saves (``_get_torch_save_params``): the policy, each optimizer
+    (TD3's actor and critic, DQN's policy optimizer, SAC's and CrossQ's entropy optimizer) and each
+    tensor that is not a module's (``log_ent_coef``), so no algorithm's state is missed by probing."""
+    state_dicts, tensors = model._get_torch_save_params()
+    out = {"policy": model.policy.state_dict()}
+    for name in state_dicts:
+        if name != "policy":
+            out[f"sb3/{name}"] = _attr(model, name).state_dict()
+    for name in tensors:
+        out[f"sb3/{name}"] = _attr(model, name).detach().clone()
+    return out
+
+
+def load_torch_state(model, blob: dict[str, Any]) -> None:
+    """:func:`torch_state` back into a freshly built model of the same algorithm and settings."""
+    import torch
+
+    state_dicts, tensors = model._get_torch_save_params()
+    model.policy.load_state_dict(blob["policy"])
+    for name in state_dicts:
+        if name != "policy":
+            key = f"sb3/{name}" if f"sb3/{name}" in blob else _LEGACY_KEYS.get(name, f"sb3/{name}")
+            _attr(model, name).load_state_dict(blob[key])
+    with torch.no_grad():
+        for name in tensors:  # in place: the optimizer that trains the tensor keeps it
+            _attr(model, name).copy_(blob[f"sb3/{name}"])
 
 
 def _buffer_arrays(buffer) -> dict[str, np.ndarray]:
@@ -264,8 +292,7 @@ class SB3Backbone:
         import torch
 
         model = self.model
-        blob = {"policy": model.policy.state_dict(), **torch_rng_state(model.device)}
-        blob.update({f"optimizer/{k}": opt.state_dict() for k, opt in _optimizers(model.policy).items()})
+        blob = {**torch_state(model), **torch_rng_state(model.device)}
         synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
         buf = model.replay_buffer
         arrays = _buffer_arrays(buf)
@@ -305,9 +332,7 @@ class SB3Backbone:
                 f"{directory}: checkpoint version {state.get('version')!r}, this necsa reads {CHECKPOINT_VERSION}"
             )
         blob = load_torch(directory / "model.pt")
-        model.policy.load_state_dict(blob["policy"])
-        for k, opt in _optimizers(model.policy).items():
-            opt.load_state_dict(blob[f"optimizer/{k}"])
+        load_torch_state(model, blob)
         arrays = load_npz(directory / "buffer.npz")
         model._last_obs = arrays.pop("last_obs")
         model._last_original_obs = arrays.pop("last_original_obs", None)

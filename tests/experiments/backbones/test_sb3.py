@@ -1,0 +1,65 @@
+"""The SB3 backbone's checkpoints hold what each algorithm declares it saves (``_get_torch_save_params``)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+import torch
+
+from necsa.experiments.backbones.sb3 import load_torch_state, torch_state
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    return a == b
+
+
+def _trained(cls, seed=0, **kw):
+    model = cls("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=50, seed=seed, verbose=0,
+                policy_kwargs=dict(net_arch=[16, 16]), **kw)  # fmt: skip
+    model.learn(120)
+    return model
+
+
+def test_an_algorithm_with_an_entropy_coefficient_resumes_it_and_its_optimizer():
+    """SAC (as CrossQ) trains ``log_ent_coef`` with its own optimizer: probing for ``actor`` and
+    ``critic`` optimizers missed both, so a resumed run went on with a fresh coefficient."""
+    from stable_baselines3 import SAC
+
+    model = _trained(SAC)
+    blob = torch_state(model)
+    assert {"sb3/actor.optimizer", "sb3/critic.optimizer", "sb3/ent_coef_optimizer", "sb3/log_ent_coef"} <= set(blob)
+    fresh = SAC("MlpPolicy", gym.make("Pendulum-v1"), seed=1, verbose=0, policy_kwargs=dict(net_arch=[16, 16]))
+    assert not torch.equal(fresh.log_ent_coef, model.log_ent_coef)
+    load_torch_state(fresh, blob)
+    assert torch.equal(fresh.log_ent_coef, model.log_ent_coef)
+    assert fresh.ent_coef_optimizer.param_groups[0]["params"][0] is fresh.log_ent_coef  # still trained by it
+    assert _same(fresh.ent_coef_optimizer.state_dict(), model.ent_coef_optimizer.state_dict())
+    assert _same(fresh.actor.optimizer.state_dict(), model.actor.optimizer.state_dict())
+    assert _same(fresh.policy.state_dict(), model.policy.state_dict())
+
+
+@pytest.mark.parametrize("algo", ["TD3", "DQN"])
+def test_checkpoints_written_under_the_old_keys_still_load(algo):
+    """Before, the optimizers were saved as ``optimizer/actor``, ``optimizer/critic`` (TD3, DDPG) and
+    ``optimizer/policy`` (DQN): a run checkpointed then resumes now."""
+    import stable_baselines3
+
+    cls = getattr(stable_baselines3, algo)
+    env = gym.make("CartPole-v1") if algo == "DQN" else gym.make("Pendulum-v1")
+    model = cls("MlpPolicy", env, learning_starts=50, seed=0, verbose=0, policy_kwargs=dict(net_arch=[16, 16]))
+    model.learn(120)
+    legacy = {"policy": model.policy.state_dict()}
+    if algo == "TD3":
+        names = {"actor": model.actor.optimizer, "critic": model.critic.optimizer}
+    else:
+        names = {"policy": model.policy.optimizer}
+    legacy.update({f"optimizer/{k}": opt.state_dict() for k, opt in names.items()})
+    fresh = cls("MlpPolicy", env, seed=1, verbose=0, policy_kwargs=dict(net_arch=[16, 16]))
+    load_torch_state(fresh, legacy)
+    assert _same(torch_state(fresh), torch_state(model))
