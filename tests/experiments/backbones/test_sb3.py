@@ -63,3 +63,25 @@ def test_checkpoints_written_under_the_old_keys_still_load(algo):
     fresh = cls("MlpPolicy", env, seed=1, verbose=0, policy_kwargs=dict(net_arch=[16, 16]))
     load_torch_state(fresh, legacy)
     assert _same(torch_state(fresh), torch_state(model))
+
+
+def test_a_methods_own_buffer_that_does_not_do_the_asked_n_step_returns_is_refused(tmp_path):
+    """A method that brings its own SB3 buffer used to drop ``--n-steps`` silently (DQN then trained on
+    1-step returns); the buffer built must compute the returns asked for."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from necsa.experiments.backbones.sb3 import _build_model
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.methods.base import Method
+
+    class OwnBuffer(Method):
+        name = "own"
+
+        def sb3_buffer(self):
+            return ReplayBuffer, {}
+
+    config = TrainConfig(env="Pendulum-v1", method="none", algo="td3", n_steps=3, buffer_size=1000).resolved()
+    with pytest.raises(ValueError, match=r"--n-steps 3: .* replay buffer \(ReplayBuffer\) computes 1-step"):
+        _build_model(config, gym.make("Pendulum-v1"), OwnBuffer(config), tmp_path)
+    config.n_steps = 1
+    assert _build_model(config, gym.make("Pendulum-v1"), OwnBuffer(config), tmp_path).replay_buffer.n_envs == 1

@@ -115,6 +115,12 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
             model = HookedTD3("MlpPolicy", env, hooks=method.learner_hooks(), **td3, **kwargs)
         else:
             model = HookedDDPG("MlpPolicy", env, hooks=method.learner_hooks(), **kwargs)
+    want = config.n_steps or 1
+    have = int(getattr(model.replay_buffer, "n_steps", 1))  # what the buffer declares it computes
+    if want != have:  # a method's own buffer that does not do n-step returns would train on 1-step ones
+        name = type(model.replay_buffer).__name__
+        raise ValueError(f"--n-steps {want}: --method {config.method}'s replay buffer ({name}) computes {have}-step "
+                         f"returns: give --n-steps {have}, or a method whose buffer does {want}-step ones")  # fmt: skip
     method.attach(model)
     return model
 
