@@ -85,3 +85,40 @@ def test_a_methods_own_buffer_that_does_not_do_the_asked_n_step_returns_is_refus
         _build_model(config, gym.make("Pendulum-v1"), OwnBuffer(config), tmp_path)
     config.n_steps = 1
     assert _build_model(config, gym.make("Pendulum-v1"), OwnBuffer(config), tmp_path).replay_buffer.n_envs == 1
+
+
+def test_dqn_acts_on_the_methods_values_and_is_sb3s_without_a_hook():
+    """``Method.act_values`` decides the greedy actions of training and evaluation (what EVA mixes its
+    memory into); without one, and with the identity, the agent is SB3's DQN step for step; the
+    targets and the loss never see the hook."""
+    import numpy as np
+    from stable_baselines3 import DQN
+    from stable_baselines3.dqn.policies import MlpPolicy
+
+    from necsa.experiments.backbones.learners import acting_policy
+
+    def run(policy, hook=None, steps=400):
+        env = gym.make("CartPole-v1")
+        model = DQN(policy, env, learning_starts=100, exploration_fraction=0.1, seed=0, verbose=0,
+                    policy_kwargs=dict(net_arch=[16]), train_freq=1, target_update_interval=50)  # fmt: skip
+        if hook is not None:
+            model.policy.q_net.act_hook = hook
+        model.learn(steps)
+        obs = np.random.default_rng(0).normal(size=(32, 4)).astype(np.float32)
+        return model, model.predict(obs, deterministic=True)[0]
+
+    plain, acts = run("MlpPolicy")
+    same, acts_same = run(acting_policy(MlpPolicy), hook=lambda f, q: q)
+    assert acting_policy(MlpPolicy) is acting_policy(MlpPolicy)
+    np.testing.assert_array_equal(acts, acts_same)
+    assert _same(plain.policy.state_dict(), same.policy.state_dict())  # the same learning, step for step
+    seen = []
+
+    def toward_0(features, q):
+        seen.append(features.shape)
+        return q + torch.tensor([1e6, 0.0])
+
+    steered, acts_0 = run(acting_policy(MlpPolicy), hook=toward_0)
+    assert (acts_0 == 0).all() and not (acts == 0).all()
+    assert seen[0][1] == 4 and len(seen) > 100  # greedy steps of training too; the extractor's output (obs)
+    assert steered.q_net_target.act_hook is None

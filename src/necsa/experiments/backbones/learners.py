@@ -12,6 +12,7 @@ has ended.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,33 @@ from stable_baselines3 import DDPG, TD3
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.utils import polyak_update
 
-__all__ = ["HookedDDPG", "HookedTD3", "LearnerHooks", "WholeEpisodeReplayBuffer"]
+__all__ = ["HookedDDPG", "HookedTD3", "LearnerHooks", "WholeEpisodeReplayBuffer", "acting_policy"]
+
+
+@functools.cache
+def acting_policy(base: type) -> type:
+    """SB3's DQN policy class ``base`` (``CnnPolicy``, ``MlpPolicy``) whose online Q-network acts on
+    ``act_hook(features, q_values)`` where one is set (:meth:`Method.act_values`): SB3's DQN acts
+    through ``q_net._predict`` in training (when epsilon does not explore) and in ``predict``, and
+    never for its targets or loss, which call the networks themselves. Without a hook it is SB3's."""
+    from stable_baselines3.dqn.policies import QNetwork
+
+    class ActingQNetwork(QNetwork):
+        act_hook = None  # set on the online network by the backbone: method.act_values
+
+        def _predict(self, observation, deterministic: bool = True):
+            if self.act_hook is None:
+                return super()._predict(observation, deterministic)
+            features = self.extract_features(observation, self.features_extractor)
+            return self.act_hook(features, self.q_net(features)).argmax(dim=1).reshape(-1)
+
+    class ActingPolicy(base):
+        def make_q_net(self):
+            net_args = self._update_features_extractor(self.net_args, features_extractor=None)
+            return ActingQNetwork(**net_args).to(self.device)
+
+    ActingPolicy.__name__ = ActingPolicy.__qualname__ = f"Acting{base.__name__}"
+    return ActingPolicy
 
 
 class LearnerHooks:

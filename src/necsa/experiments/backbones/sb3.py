@@ -88,8 +88,12 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
     if config.algo == "dqn":
         if buffer_class is None:
             kwargs["n_steps"] = config.n_steps  # a method's buffer does its own n-step returns
+        from stable_baselines3.dqn.policies import CnnPolicy
+
+        from necsa.experiments.backbones.learners import acting_policy
+
         model = DQN(
-            "CnnPolicy",
+            acting_policy(CnnPolicy),
             env,
             target_update_interval=config.target_update,
             exploration_fraction=config.exploration_steps / config.steps,
@@ -115,6 +119,10 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
             model = HookedTD3("MlpPolicy", env, hooks=method.learner_hooks(), **td3, **kwargs)
         else:
             model = HookedDDPG("MlpPolicy", env, hooks=method.learner_hooks(), **kwargs)
+    from necsa.experiments.methods.base import Method
+
+    if config.algo == "dqn" and type(method).act_values is not Method.act_values:
+        model.policy.q_net.act_hook = method.act_values  # the online network only: targets never act
     want = config.n_steps or 1
     have = int(getattr(model.replay_buffer, "n_steps", 1))  # what the buffer declares it computes
     if want != have:  # a method's own buffer that does not do n-step returns would train on 1-step ones

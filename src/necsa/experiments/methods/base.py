@@ -7,6 +7,8 @@ backbones, None for pixel ones), and hands it to the backbone and the run layer,
   :meth:`Method.learner_hooks` (how the critic's target and loss change; None: SB3's own) or
   :meth:`Method.sb3_learner` (a learner of its own: GEM's), then :meth:`Method.attach` with the
   built model;
+- when a DQN agent acts (training and evaluation): :meth:`Method.act_values`, the values it takes
+  the argmax of;
 - as it trains: :meth:`Method.pop_episodes` (when :attr:`Method.logs_episodes`: the method's buffer
   reports finished episodes, with its diagnostics; otherwise the backbone logs them from the env),
   :meth:`Method.progress` (the progress bar's extra fields), :meth:`Method.scalars` (TensorBoard),
@@ -63,6 +65,14 @@ class Method:
     def learner_hooks(self) -> LearnerHooks | None:
         """How the critic's target and loss change (TD3, DDPG); None: SB3's TD3/DDPG unchanged."""
         return None
+
+    def act_values(self, features: Any, q_values: Any) -> Any:
+        """The action values a DQN agent acts on (greedy in training, where epsilon does not explore,
+        and in evaluation): ``q_values`` (B, actions) from the Q-network's head over ``features``
+        (B, d), the features extractor's output (on Atari NatureCNN's 512 units). The default acts
+        on the Q-network's own values; a method that mixes in a memory's (EVA) returns its own, of
+        the same shape. Targets and losses never see it."""
+        return q_values
 
     def tianshou_buffer(self, size: int, trunk: Any, obs_shape: tuple[int, ...], **kwargs: Any) -> Any:
         """Rainbow's replay buffer: Tianshou's prioritized one with ``kwargs`` (alpha, beta, ...).
