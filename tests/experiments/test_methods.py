@@ -138,9 +138,9 @@ def test_sweep_crosses_methods_and_their_own_settings(tmp_path):
     configs = expand(tmp_path, ["Hopper-v5"], methods=["emac", "none"], seeds=[0], grid={"emac_alpha": [0.05, 0.1]})
     names = sorted(Path(c.out).name for c in configs)
     assert names == [
+        "Hopper-v5-ddpg-0",  # the plain backbone on EMAC's; its runs do not cross EMAC's settings
         "Hopper-v5-emac-ddpg-emac_alpha=0.05-0",
         "Hopper-v5-emac-ddpg-emac_alpha=0.1-0",
-        "Hopper-v5-td3-0",  # the plain backbone's default; its runs do not cross EMAC's settings
     ]
     assert main(["sweep", "--env", "Hopper-v5", "--method", "necsa", "--necsa", "on", "--out", str(tmp_path)]) == 2
 

@@ -59,11 +59,9 @@ _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "do
 
 
 def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
-    """The SB3 algorithm of the run, with the method's replay buffer and learner hooks."""
-    from stable_baselines3 import DQN
-    from stable_baselines3.common.noise import NormalActionNoise
-
-    from necsa.experiments.backbones.learners import HookedDDPG, HookedTD3
+    """The SB3 algorithm of the run (its builder in :data:`BUILDERS`), with the method's replay buffer,
+    learner or hooks; then the checks of what was built, and the method attached."""
+    from necsa.experiments.methods.base import Method
 
     kwargs = dict(
         learning_rate=config.learning_rate,
@@ -85,43 +83,10 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
         kwargs["replay_buffer_class"] = buffer_class
     if buffer_kwargs:
         kwargs["replay_buffer_kwargs"] = buffer_kwargs
-    if config.algo == "dqn":
-        if buffer_class is None:
-            kwargs["n_steps"] = config.n_steps  # a method's buffer does its own n-step returns
-        from stable_baselines3.dqn.policies import CnnPolicy
-
-        from necsa.experiments.backbones.learners import acting_policy
-
-        model = DQN(
-            acting_policy(CnnPolicy),
-            env,
-            target_update_interval=config.target_update,
-            exploration_fraction=config.exploration_steps / config.steps,
-            exploration_initial_eps=1.0,
-            exploration_final_eps=0.05,
-            **kwargs,
-        )
-    else:
-        n_act = int(np.prod(env.action_space.shape))
-        kwargs.update(
-            tau=config.tau,
-            action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)),
-            policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
-        )
-        td3 = dict(policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5)
-        own = method.sb3_learner()
-        if own is not None:  # a method with a learner of its own (GEM): TD3's settings, its policy
-            learner, extra = own
-            extra = dict(extra)
-            kwargs["policy_kwargs"] = extra.pop("policy_kwargs", kwargs["policy_kwargs"])
-            model = learner(extra.pop("policy", "MlpPolicy"), env, **td3, **extra, **kwargs)
-        elif config.algo == "td3":
-            model = HookedTD3("MlpPolicy", env, hooks=method.learner_hooks(), **td3, **kwargs)
-        else:
-            model = HookedDDPG("MlpPolicy", env, hooks=method.learner_hooks(), **kwargs)
-    from necsa.experiments.methods.base import Method
-
-    if config.algo == "dqn" and type(method).act_values is not Method.act_values:
+    model = BUILDERS[config.algo](config, env, method, kwargs)
+    if type(method).act_values is not Method.act_values:
+        if config.algo != "dqn":
+            raise ValueError(f"--method {config.method} sets the values a DQN agent acts on: it runs on --algo dqn")
         model.policy.q_net.act_hook = method.act_values  # the online network only: targets never act
     want = config.n_steps or 1
     have = int(getattr(model.replay_buffer, "n_steps", 1))  # what the buffer declares it computes
@@ -131,6 +96,56 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
                          f"returns: give --n-steps {have}, or a method whose buffer does {want}-step ones")  # fmt: skip
     method.attach(model)
     return model
+
+
+def _build_dqn(config: TrainConfig, env, method: Method, kwargs: dict[str, Any]):
+    """SB3's DQN on Atari frames (Nature CNN), acting through the method's :meth:`Method.act_values`."""
+    from stable_baselines3 import DQN
+    from stable_baselines3.dqn.policies import CnnPolicy
+
+    from necsa.experiments.backbones.learners import acting_policy
+
+    if "replay_buffer_class" not in kwargs:
+        kwargs["n_steps"] = config.n_steps  # SB3's own buffer: its n-step returns (a method's does its own)
+    return DQN(acting_policy(CnnPolicy), env, target_update_interval=config.target_update,
+               exploration_fraction=config.exploration_steps / config.steps, exploration_initial_eps=1.0,
+               exploration_final_eps=0.05, **kwargs)  # fmt: skip
+
+
+def _actor_critic_kwargs(config: TrainConfig, env, kwargs: dict[str, Any]) -> dict[str, Any]:
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    n_act = int(np.prod(env.action_space.shape))
+    return dict(kwargs, tau=config.tau, policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
+                action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)))  # fmt: skip
+
+
+_TD3 = dict(policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5)  # the authors' TD3 (SPEC 8)
+
+
+def _build_td3(config: TrainConfig, env, method: Method, kwargs: dict[str, Any]):
+    """SB3's TD3 with the method's critic hooks, or the method's own TD3-based learner (GEM's)."""
+    from necsa.experiments.backbones.learners import HookedTD3
+
+    kwargs = _actor_critic_kwargs(config, env, kwargs)
+    own = method.sb3_learner()
+    if own is not None:  # a method with a learner of its own (GEM): TD3's settings, its policy
+        learner, extra = own
+        extra = dict(extra)
+        kwargs["policy_kwargs"] = extra.pop("policy_kwargs", kwargs["policy_kwargs"])
+        return learner(extra.pop("policy", "MlpPolicy"), env, **_TD3, **extra, **kwargs)
+    return HookedTD3("MlpPolicy", env, hooks=method.learner_hooks(), **_TD3, **kwargs)
+
+
+def _build_ddpg(config: TrainConfig, env, method: Method, kwargs: dict[str, Any]):
+    """SB3's DDPG with the method's critic hooks."""
+    from necsa.experiments.backbones.learners import HookedDDPG
+
+    return HookedDDPG("MlpPolicy", env, hooks=method.learner_hooks(), **_actor_critic_kwargs(config, env, kwargs))
+
+
+# --algo -> the builder of its SB3 algorithm: (config, env, method, common SB3 kwargs) -> model
+BUILDERS = {"dqn": _build_dqn, "td3": _build_td3, "ddpg": _build_ddpg}
 
 
 def _resumed_logger(tb_dir: Path, name: str, step: int):
