@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments import registry
-from necsa.experiments.envs import is_atari, is_dmc
+from necsa.experiments.envs import family
 from necsa.experiments.methods.presets import drqv2_settings, get_preset
 from necsa.io import check_reachable, read_text
 
@@ -166,7 +166,7 @@ class TrainConfig:
         if algo.name not in entry.algos:
             raise ValueError(f"--method {self.method} runs on {' or '.join(entry.algos)}, not --algo {algo.name}")
         self._check_method_settings()
-        kind = "Atari" if is_atari(self.env) else "DMControl" if is_dmc(self.env) else None
+        kind = family(self.env).pixels
         pixels = None if algo.inputs == "vector" else algo.inputs
         if kind != pixels:
             by_inputs = {b.name: b.inputs for b in registry.BACKBONES.values() if b.name in entry.algos}

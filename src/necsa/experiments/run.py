@@ -44,6 +44,7 @@ from necsa.experiments.checkpoint import (
     write_checkpoint_dir,
 )
 from necsa.experiments.config import BOOKKEEPING, RESUME_OVERRIDES
+from necsa.experiments.envs import AtariGames
 from necsa.io import atomic_write, open_regular, read_text, synced_write
 
 if TYPE_CHECKING:
@@ -70,7 +71,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python caller configures logging
 
-EVAL_EPSILON = 0.005  # Atari evaluation: epsilon-greedy, as the authors' eps_test
+EVAL_EPSILON = AtariGames.eval_epsilon  # Atari evaluation: epsilon-greedy, as the authors' eps_test
 EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
 EPISODE_COLUMNS = [
     "step",

@@ -343,14 +343,14 @@ def _method_backbones(methods: Sequence[str], algos: Sequence[str] | None) -> li
 def check_buildable(configs: Iterable[TrainConfig]) -> None:
     """Make each task's env once and each run's method (NECSA's core), so that a task that does not
     exist or a setting only the method can judge (bounds, epsilon's range...) fails before any run starts."""
-    from necsa.experiments.envs import check_env_id, check_vector_spaces, is_atari, is_dmc, make_env
+    from necsa.experiments.envs import check_env_id, check_vector_spaces, family, make_env
 
     envs: dict[str, Any] = {}
     try:
         for c in configs:
             if c.env not in envs:
                 check_env_id(c.env)  # pixel tasks: without building their envs
-                envs[c.env] = None if is_atari(c.env) or is_dmc(c.env) else make_env(c.env)
+                envs[c.env] = None if family(c.env).pixels else make_env(c.env)
                 if envs[c.env] is not None:
                     check_vector_spaces(envs[c.env], c.env, c.algo)
             try:

@@ -44,8 +44,7 @@ from necsa.experiments.checkpoint import (
     set_torch_rng_state,
     torch_rng_state,
 )
-from necsa.experiments.envs import is_atari, make_env
-from necsa.experiments.run import EVAL_EPSILON
+from necsa.experiments.envs import family
 from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
@@ -237,13 +236,10 @@ class SB3Backbone:
     unit: ClassVar[str] = "step"
 
     def __init__(self, config: TrainConfig, method: Method, run_dir: Path) -> None:
-        from stable_baselines3.common.monitor import Monitor
-
         self.config, self.method = config, method
-        self.atari = is_atari(config.env)
-        # Atari envs carry their own Monitor under the preprocessing (raw full-game scores)
-        self.env = make_env(config.env, training=True) if self.atari else Monitor(make_env(config.env))
-        self.eval_env = make_env(config.env, training=False) if self.atari else Monitor(make_env(config.env))
+        self.family = family(config.env)
+        self.env = self.family.monitored(config.env, training=True)
+        self.eval_env = self.family.monitored(config.env, training=False)
         if config.checkpoint_every:
             check_env_savable(self.env)
         self.model = _build_model(config, self.env, method, run_dir)
@@ -301,12 +297,12 @@ class SB3Backbone:
         from stable_baselines3.common.evaluation import evaluate_policy
 
         model = self.model
-        if self.atari:  # epsilon-greedy 0.005 as the authors: a greedy policy can stall a game (no FIRE)
-            rate, model.exploration_rate = model.exploration_rate, EVAL_EPSILON
-        returns, _ = evaluate_policy(
-            model, self.eval_env, n_eval_episodes=episodes, deterministic=not self.atari, return_episode_rewards=True
-        )
-        if self.atari:
+        epsilon = self.family.eval_epsilon  # (Atari: a greedy policy can stall a game, with no FIRE)
+        if epsilon is not None:
+            rate, model.exploration_rate = model.exploration_rate, epsilon
+        returns, _ = evaluate_policy(model, self.eval_env, n_eval_episodes=episodes, deterministic=epsilon is None,
+                                     return_episode_rewards=True)  # fmt: skip
+        if epsilon is not None:
             model.exploration_rate = rate
         return np.asarray(returns, dtype=np.float64)
 

@@ -1,11 +1,20 @@
-"""The task's env for a run, by its Gymnasium id: MuJoCo (or any registered Gymnasium env) as it is,
-Atari preprocessed (``atari.py``), DMControl from pixels (``dmc.py``)."""
+"""The task's env for a run, by its Gymnasium id: one class per env family (:class:`EnvFamily`).
+
+- :class:`GymnasiumTasks`: MuJoCo (or any registered Gymnasium env) as it is, state vectors;
+- :class:`AtariGames`: ALE games preprocessed (``atari.py``), pixels;
+- :class:`DMControlTasks`: DMControl from pixels (``dmc.py``).
+
+:func:`family` gives the family of an env id; nothing outside this package tests an id's prefix.
+"""
 
 from __future__ import annotations
 
+from typing import Any, ClassVar
+
 from necsa.experiments.envs.atari import is_atari, make_atari_env
 
-__all__ = ["check_env_id", "check_vector_spaces", "is_atari", "is_dmc", "make_env"]
+__all__ = ["FAMILIES", "AtariGames", "DMControlTasks", "EnvFamily", "GymnasiumTasks", "check_env_id",
+           "check_vector_spaces", "family", "is_atari", "is_dmc", "make_env"]  # fmt: skip
 
 
 def is_dmc(env_id: str) -> bool:
@@ -13,20 +22,122 @@ def is_dmc(env_id: str) -> bool:
     return env_id.startswith("dm_control/")
 
 
-def make_env(env_id: str, training: bool = True):
-    """The task's env; ``training`` selects Atari's episodic lives and reward clipping."""
-    import gymnasium as gym
+class EnvFamily:
+    """A family of tasks: which ids it owns, how their envs are made and checked, how a policy is
+    evaluated on them, and the zero of their normalised scores."""
 
-    if is_atari(env_id):
+    #: the family's name in messages; None for the state-vector tasks (a backbone's ``inputs`` ``vector``)
+    pixels: ClassVar[str | None] = None
+    #: what the family's runs abstract by default: ``state_action`` vectors, or a network's ``hidden`` features
+    default_mode: ClassVar[str] = "state_action"
+    #: evaluation acts epsilon-greedy with this epsilon (None: deterministic)
+    eval_epsilon: ClassVar[float | None] = None
+
+    def owns(self, env_id: str) -> bool:
+        raise NotImplementedError
+
+    def make(self, env_id: str, training: bool = True) -> Any:
+        """The task's env; ``training`` selects what differs between training and evaluation envs."""
+        raise NotImplementedError
+
+    def monitored(self, env_id: str, training: bool = True) -> Any:
+        """The env with SB3's ``Monitor`` outermost (episode returns as the env gives them), unless the
+        family logs its own raw scores."""
+        from stable_baselines3.common.monitor import Monitor
+
+        return Monitor(self.make(env_id, training))
+
+    def check_id(self, env_id: str) -> None:
+        """Raise a ValueError naming the fix if the id names no task of the family (without making the
+        env where that can be avoided)."""
+
+    def random_score(self, env_id: str) -> float | None:
+        """A published random policy's score (the zero of normalised scores); None: the runs' own
+        random-action episodes give it."""
+        return None
+
+
+class GymnasiumTasks(EnvFamily):
+    """MuJoCo and any other registered Gymnasium env, as it is."""
+
+    def owns(self, env_id: str) -> bool:
+        return True
+
+    def make(self, env_id: str, training: bool = True) -> Any:
+        import gymnasium as gym
+
+        try:
+            return gym.make(env_id)
+        except gym.error.Error as e:
+            raise ValueError(f"unknown env {env_id!r} ({e}); MuJoCo tasks are named like Hopper-v5") from None
+
+
+class AtariGames(EnvFamily):
+    """ALE games (``ALE/<Game>-v5``) with the usual preprocessing; raw game scores for evaluation."""
+
+    pixels = "Atari"
+    default_mode = "hidden"
+    eval_epsilon = 0.005  # as the authors' eps_test: a greedy policy can stall a game (no FIRE)
+
+    def owns(self, env_id: str) -> bool:
+        return is_atari(env_id)
+
+    def make(self, env_id: str, training: bool = True) -> Any:
         return make_atari_env(env_id, training)
-    if is_dmc(env_id):
+
+    def monitored(self, env_id: str, training: bool = True) -> Any:
+        return self.make(env_id, training)  # its own Monitor sits under the preprocessing: raw full-game scores
+
+    def check_id(self, env_id: str) -> None:
+        import ale_py
+        import gymnasium as gym
+
+        from necsa.experiments.envs.atari import ATARI_GAMES
+
+        gym.register_envs(ale_py)
+        try:
+            gym.spec(env_id)
+        except gym.error.Error as e:
+            games = ", ".join(f"ALE/{g}-v5" for g in ATARI_GAMES)
+            raise ValueError(f"unknown Atari game {env_id!r} ({e}); the paper's games: {games}") from None
+
+    def random_score(self, env_id: str) -> float | None:
+        from necsa.experiments.envs.atari import ATARI_RANDOM
+
+        return ATARI_RANDOM.get(env_id.split("/")[-1].split("-")[0], 0.0)
+
+
+class DMControlTasks(EnvFamily):
+    """DMControl tasks from pixels (``dm_control/<domain>-<task>-v0``), as DrQ-v2 sees them."""
+
+    pixels = "DMControl"
+    default_mode = "hidden"
+
+    def owns(self, env_id: str) -> bool:
+        return is_dmc(env_id)
+
+    def make(self, env_id: str, training: bool = True) -> Any:
         from necsa.experiments.envs.dmc import make_dmc_env
 
         return make_dmc_env(env_id)
-    try:
-        return gym.make(env_id)
-    except gym.error.Error as e:
-        raise ValueError(f"unknown env {env_id!r} ({e}); MuJoCo tasks are named like Hopper-v5") from None
+
+    def check_id(self, env_id: str) -> None:
+        from necsa.experiments.envs.dmc import check_dmc_id
+
+        check_dmc_id(env_id)
+
+
+FAMILIES: tuple[EnvFamily, ...] = (AtariGames(), DMControlTasks(), GymnasiumTasks())  # the last owns the rest
+
+
+def family(env_id: str) -> EnvFamily:
+    """The family of an env id."""
+    return next(f for f in FAMILIES if f.owns(env_id))
+
+
+def make_env(env_id: str, training: bool = True):
+    """The task's env; ``training`` selects Atari's episodic lives and reward clipping."""
+    return family(env_id).make(env_id, training)
 
 
 def check_vector_spaces(env, env_id: str, algo: str) -> None:
@@ -51,19 +162,4 @@ def check_env_id(env_id: str) -> None:
     """Raise a ValueError naming the fix if an Atari or DMControl id names no task (without making the
     env: a sweep's ``--dry-run`` checks every id this way before any run starts). Other ids are checked
     by making their env."""
-    if is_atari(env_id):
-        import ale_py
-        import gymnasium as gym
-
-        from necsa.experiments.envs.atari import ATARI_GAMES
-
-        gym.register_envs(ale_py)
-        try:
-            gym.spec(env_id)
-        except gym.error.Error as e:
-            games = ", ".join(f"ALE/{g}-v5" for g in ATARI_GAMES)
-            raise ValueError(f"unknown Atari game {env_id!r} ({e}); the paper's games: {games}") from None
-    elif is_dmc(env_id):
-        from necsa.experiments.envs.dmc import check_dmc_id
-
-        check_dmc_id(env_id)
+    family(env_id).check_id(env_id)

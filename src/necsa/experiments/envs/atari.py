@@ -13,10 +13,16 @@ both envs.
 
 from __future__ import annotations
 
-__all__ = ["ATARI_GAMES", "is_atari", "make_atari_env"]
+__all__ = ["ATARI_GAMES", "ATARI_RANDOM", "is_atari", "make_atari_env"]
 
 # the paper's six games (SPEC section 9)
 ATARI_GAMES = ("Alien", "Breakout", "Enduro", "MsPacman", "Qbert", "SpaceInvaders")
+
+
+# Random-policy game scores (Mnih et al. 2015; the data-efficient Rainbow paper's table, docs/ANCHORS.md):
+# the zero of Atari's normalised scores, since a run's own random episodes are lives with clipped rewards
+ATARI_RANDOM = {"Alien": 227.8, "Breakout": 1.7, "Enduro": 0.0, "MsPacman": 307.3, "Qbert": 163.9,
+                "SpaceInvaders": 148.0}  # fmt: skip
 
 
 def is_atari(env_id: str) -> bool:

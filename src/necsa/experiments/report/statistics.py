@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from necsa.experiments.envs import is_atari
+from necsa.experiments.envs import family
+from necsa.experiments.envs.atari import ATARI_RANDOM  # (re-exported: the report's Atari zero)
 from necsa.experiments.report.runs import NOT_METHOD, Run, by_method, comparisons, task_name
 
 __all__ = [
@@ -70,12 +71,6 @@ TD3_REFERENCE = {
     "Humanoid": 5043.0,
     "Swimmer": 96.0,
 }
-
-
-# Random-policy game scores (Mnih et al. 2015; the data-efficient Rainbow paper's table, docs/ANCHORS.md):
-# the zero of Atari's normalised scores, since a run's own random episodes are lives with clipped rewards
-ATARI_RANDOM = {"Alien": 227.8, "Breakout": 1.7, "Enduro": 0.0, "MsPacman": 307.3, "Qbert": 163.9,
-                "SpaceInvaders": 148.0}  # fmt: skip
 
 
 ABLATION_KEYS = ("order", "mode", "grid", "epsilon", "revision", "algo", "measure", "projection_dim")
@@ -188,8 +183,9 @@ def _reference(runs: list[Run], env: str, normalize: str) -> dict[str, Any]:
     that baseline's mean final return); ``"reference"`` is the first baseline's, for display.
     """
     # Atari runs log lives with clipped rewards, not game scores: their zero is the published random score
-    rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return) and not is_atari(env)]
-    random = ATARI_RANDOM.get(task_name(env), 0.0) if is_atari(env) else float(np.mean(rnd)) if rnd else 0.0
+    published = family(env).random_score(env)
+    rnd = [r.random_return for r in runs if r.env == env and math.isfinite(r.random_return)]
+    random = published if published is not None else float(np.mean(rnd)) if rnd else 0.0
     if normalize == "anchors":
         ref = TD3_REFERENCE.get(task_name(env))
         if ref is None:
