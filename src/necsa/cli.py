@@ -11,9 +11,9 @@ import numpy as np
 from necsa import __version__
 from necsa.core import Necsa
 from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
+from necsa.experiments.backbones.drqv2_tasks import DRQV2_SCHEDULES
 from necsa.experiments.config import ALGOS, DEVICES, MEASURES, METHOD_NAMES, MODES, REVISIONS
 from necsa.experiments.methods.gem import PAIRINGS
-from necsa.experiments.methods.presets import DRQV2_SCHEDULES
 from necsa.io import open_regular
 from necsa.logs import show_messages
 

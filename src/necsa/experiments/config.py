@@ -18,8 +18,9 @@ from typing import Any, Literal
 
 from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
 from necsa.experiments import registry
+from necsa.experiments.backbones.drqv2_tasks import drqv2_settings
 from necsa.experiments.envs import family
-from necsa.experiments.methods.presets import drqv2_settings, get_preset
+from necsa.experiments.methods.presets import get_preset
 from necsa.io import check_reachable, read_text
 
 __all__ = [

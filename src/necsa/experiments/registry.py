@@ -98,7 +98,7 @@ BACKBONES: dict[str, BackboneEntry] = {
         # DrQ-v2 (Yarats et al. 2021), counted in frames (action repeat 2): 4000 seed frames, an update every
         # 4 frames (their update_every_steps: 2 counts agent steps), n-step 3, lr 1e-4, batch 256, tau 0.01;
         # the buffer holds 250k agent steps (500k frames: the paper's budget) as single 84x84 frames, 5.3 GB
-        # when full; per task (presets.drqv2_settings) walker n-step 1 and batch 512, and the exploration std
+        # when full; per task (backbones/drqv2_tasks.py) walker n-step 1 and batch 512, and the exploration std
         # 1 -> 0.1 over the frames of the task's difficulty under the schedule (official: 200k frames on easy tasks)
         BackboneEntry("drqv2", "DrQ-v2", "necsa.experiments.backbones.drqv2:DrQv2Backbone", "DMControl",
                       dict(learning_rate=1e-4, batch_size=256, buffer_size=250_000, learning_starts=4_000,
