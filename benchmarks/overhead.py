@@ -7,7 +7,8 @@
     python benchmarks/overhead.py --algo drqv2 --out benchmarks/results/overhead_drqv2.json  # cartpole-balance
 
 ``--repeats`` pairs of runs per revision mode (default 3), each pair in two processes at once (one
-torch thread each, same seed, same steps, the backbone's default random start steps): X beside
+torch thread each, same seed, same steps, the backbone's default random start steps; ``--sequential``:
+one after the other, each alone on the machine): X beside
 NECSA-X, the process started first alternating from pair to pair. Each pair's ratio of wall times
 (training plus one final evaluation episode) is kept; the median ratio and its range over the
 pairs are reported, with the env steps (DrQ-v2: frames) per second and the episodes of both (the
@@ -38,7 +39,7 @@ DEFAULT_ENV = {"td3": "Hopper-v5", "ddpg": "Hopper-v5", "dqn": "ALE/Breakout-v5"
                "drqv2": "dm_control/cartpole-balance-v0"}  # fmt: skip
 
 
-def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False):
+def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False, sequential=False):
     cmd = [sys.executable, "-m", "necsa.cli", "train", "--env", env, "--algo", algo, "--seed", str(seed),
            "--steps", str(steps), "--eval-every", str(steps), "--eval-episodes", "1", "--quiet",
            "--checkpoint-every", "0"]  # fmt: skip
@@ -49,11 +50,16 @@ def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False):
         "necsa": cmd + ["--revision", revision, "--out", str(tmp / f"necsa-{revision}" / "x")],
     }
     order = ["necsa", "baseline"] if necsa_first else ["baseline", "necsa"]
-    procs = {k: subprocess.Popen(runs[k]) for k in order}
     t0 = time.perf_counter()
-    for k, p in procs.items():
-        if p.wait() != 0:
-            raise SystemExit(f"{k} run failed")
+    if sequential:  # one after the other, each alone on the machine
+        for k in order:
+            if subprocess.run(runs[k]).returncode != 0:
+                raise SystemExit(f"{k} run failed")
+    else:
+        procs = {k: subprocess.Popen(runs[k]) for k in order}
+        for k, p in procs.items():
+            if p.wait() != 0:
+                raise SystemExit(f"{k} run failed")
     out = {}
     for k in runs:
         prefix = "base" if k == "baseline" else "necsa"
@@ -66,14 +72,16 @@ def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False):
     out["ratio"] = out["necsa"] / out["baseline"]
     out["pair_wall_seconds"] = time.perf_counter() - t0
     out["necsa_started_first"] = necsa_first
+    out["sequential"] = sequential
     for k in runs:  # the next pair writes new run directories at the same paths
         shutil.rmtree(tmp / f"{'base' if k == 'baseline' else 'necsa'}-{revision}", ignore_errors=True)
     return out
 
 
-def repeated(env, algo, steps, seed, revision, tmp, repeats: int) -> dict:
+def repeated(env, algo, steps, seed, revision, tmp, repeats: int, sequential: bool = False) -> dict:
     """``repeats`` pairs, the first-started process alternating; the median ratio and its range."""
-    pairs = [run_pair(env, algo, steps, seed, revision, tmp, necsa_first=i % 2 == 1) for i in range(repeats)]
+    pairs = [run_pair(env, algo, steps, seed, revision, tmp, necsa_first=i % 2 == 1, sequential=sequential)
+             for i in range(repeats)]  # fmt: skip
     ratios = sorted(p["ratio"] for p in pairs)
     return {
         "pairs": pairs,
@@ -98,6 +106,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="pairs per revision mode (the median ratio is reported)")
     ap.add_argument("--revisions", nargs="+", choices=["episode", "sample"], help="default: both (td3, ddpg), episode")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/overhead.json"))
+    ap.add_argument("--sequential", action="store_true",
+                    help="run each pair's two runs one after the other (each alone), not side by side")  # fmt: skip
     args = ap.parse_args()
     args.env = args.env or DEFAULT_ENV[args.algo]
     args.steps = args.steps or (6000 if args.algo == "drqv2" else 20_000)
@@ -113,10 +123,12 @@ def main() -> None:
             "algo": args.algo,
             "steps": args.steps,
             "repeats": args.repeats,
+            "sequential": args.sequential,
             "unit": "frames" if args.algo == "drqv2" else "steps",
         }
         for mode in args.revisions:
-            result[mode] = repeated(args.env, args.algo, args.steps, args.seed, mode, tmp, args.repeats)
+            result[mode] = repeated(args.env, args.algo, args.steps, args.seed, mode, tmp, args.repeats,
+                                    args.sequential)  # fmt: skip
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
