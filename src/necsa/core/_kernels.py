@@ -14,24 +14,25 @@ compiles on first use (cached on disk by numba), so ``import necsa`` does not lo
 from __future__ import annotations
 
 import os
-from types import SimpleNamespace
+from types import ModuleType
 
 __all__ = ["kernels"]
 
-_KERNELS: SimpleNamespace | None | bool = False  # False: not tried yet; None: numba unavailable or disabled
+_KERNELS: ModuleType | None | bool = False  # False: not tried yet; None: numba unavailable or disabled
 
 
-def kernels() -> SimpleNamespace | None:
-    """The compiled kernels, or None where numba is not installed or ``NECSA_NUMBA=0``."""
+def kernels() -> ModuleType | None:
+    """The compiled kernels (``run_find``, ``table_gather``, ``table_deltas`` of ``_numba_kernels``), or
+    None where numba is not installed or ``NECSA_NUMBA=0``."""
     global _KERNELS
     if _KERNELS is False:
-        _KERNELS = None if os.environ.get("NECSA_NUMBA", "1") == "0" else _compile()
+        _KERNELS = None if os.environ.get("NECSA_NUMBA", "1") == "0" else _load()
     return _KERNELS
 
 
-def _compile() -> SimpleNamespace | None:
+def _load() -> ModuleType | None:
     try:
-        from necsa.core import _numba_kernels as k
+        from necsa.core import _numba_kernels
     except ImportError:  # numba is not installed
         return None
-    return SimpleNamespace(run_find=k.run_find, table_gather=k.table_gather, table_deltas=k.table_deltas)
+    return _numba_kernels

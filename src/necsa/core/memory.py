@@ -272,9 +272,13 @@ class _Table:
         s[~found] = 0.0
         return s, c, found
 
+    def kernels_for(self, batch: int):
+        """The compiled kernels for a lookup of ``batch`` keys in this table, or None (the numpy path)."""
+        return _compiled(batch, len(self.main) + len(self.recent))
+
     def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``gather(locate(q))``: in one compiled pass over the keys where numba is there."""
-        k = _compiled(q.shape[0], len(self.main) + len(self.recent))
+        k = self.kernels_for(q.shape[0])
         if k is None:
             return self.gather(self.locate(q))
         m = q.shape[0]
@@ -679,12 +683,10 @@ class EpisodicMemory:
 
         ``b`` is ``c_bar`` (the paper), or ``baseline`` where given.
         """
-        # (the replay buffers call this once per sampled batch: attribute reads rather than properties)
-        q = keys if type(keys) is np.ndarray and keys.dtype == np.uint64 else np.asarray(keys, dtype=np.uint64)
-        q = q if q.flags.c_contiguous else np.ascontiguousarray(q)
-        span = self.g_max - self.g_min if self.g_max > self.g_min else 0.0  # return_range
+        q = np.ascontiguousarray(keys, dtype=np.uint64)
+        span = self.return_range
         t = self._tables[-1]
-        k = _compiled(q.shape[0], t.main.keys.shape[0] + t.recent.keys.shape[0]) if span != 0.0 else None
+        k = t.kernels_for(q.shape[0]) if span != 0.0 else None
         if k is None:
             s, c, found = self._find(q)
             if span == 0.0 or not found.any():

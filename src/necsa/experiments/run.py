@@ -44,7 +44,6 @@ from necsa.experiments.checkpoint import (
     write_checkpoint_dir,
 )
 from necsa.experiments.config import BOOKKEEPING, RESUME_OVERRIDES
-from necsa.experiments.envs import AtariGames
 from necsa.io import atomic_write, open_regular, read_text, synced_write
 
 if TYPE_CHECKING:
@@ -57,7 +56,6 @@ __all__ = [
     "CsvLog",
     "EPISODE_COLUMNS",
     "EVAL_COLUMNS",
-    "EVAL_EPSILON",
     "RESUME_OVERRIDES",
     "RUN_STATE",
     "Run",
@@ -71,7 +69,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python caller configures logging
 
-EVAL_EPSILON = AtariGames.eval_epsilon  # Atari evaluation: epsilon-greedy, as the authors' eps_test
 EVAL_COLUMNS = ["step", "mean", "std", "min", "max"]
 EPISODE_COLUMNS = [
     "step",

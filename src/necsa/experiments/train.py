@@ -123,10 +123,10 @@ def train(config: TrainConfig) -> Path:
 def train_locked(config: TrainConfig) -> Path:
     """:func:`train` for a caller that holds the run directory's lock (a sweep's run)."""
     config = config.resolved()
-    remove_leftovers(config.run_dir)  # the lock is held: no writer of this directory is running
     if _holds_same_run(config):
         log.warning("%s holds this run, unfinished: continuing it", config.run_dir)
         return resume_locked(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
+    remove_leftovers(config.run_dir)  # the lock is held: no writer of this directory is running
     return _run(config, resume=False)
 
 

@@ -24,8 +24,7 @@ import numpy as np
 
 from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import global_rng_state, load_npz, load_torch, set_global_rng_state
-from necsa.experiments.envs import make_env
-from necsa.experiments.run import EVAL_EPSILON
+from necsa.experiments.envs import AtariGames, make_env
 from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
@@ -57,7 +56,12 @@ def _build(config: TrainConfig, method: Method):
     space = train_envs.get_env_attr("action_space")[0]
     net = RainbowNet(c=4, h=84, w=84, action_shape=[int(space.n)], num_atoms=NUM_ATOMS, noisy_std=NOISY_STD)
     policy = C51Policy(
-        model=net, action_space=space, num_atoms=NUM_ATOMS, v_min=V_MIN, v_max=V_MAX, eps_inference=EVAL_EPSILON
+        model=net,
+        action_space=space,
+        num_atoms=NUM_ATOMS,
+        v_min=V_MIN,
+        v_max=V_MAX,
+        eps_inference=AtariGames.eval_epsilon,
     )
     algorithm = RainbowDQN(
         policy=policy,

@@ -176,39 +176,36 @@ _LEGACY_KEYS = {"actor.optimizer": "optimizer/actor", "critic.optimizer": "optim
                 "policy.optimizer": "optimizer/policy"}  # fmt: skip
 
 
-def _attr(model, dotted: str):
-    for part in dotted.split("."):
-        model = getattr(model, part)
-    return model
-
-
 def torch_state(model) -> dict[str, Any]:
     """What an SB3 algorithm declares it saves (``_get_torch_save_params``): the policy, each optimizer
     (TD3's actor and critic, DQN's policy optimizer, SAC's and CrossQ's entropy optimizer) and each
     tensor that is not a module's (``log_ent_coef``), so no algorithm's state is missed by probing."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
     state_dicts, tensors = model._get_torch_save_params()
     out = {"policy": model.policy.state_dict()}
     for name in state_dicts:
         if name != "policy":
-            out[f"sb3/{name}"] = _attr(model, name).state_dict()
+            out[f"sb3/{name}"] = recursive_getattr(model, name).state_dict()
     for name in tensors:
-        out[f"sb3/{name}"] = _attr(model, name).detach().clone()
+        out[f"sb3/{name}"] = recursive_getattr(model, name).detach().clone()
     return out
 
 
 def load_torch_state(model, blob: dict[str, Any]) -> None:
     """:func:`torch_state` back into a freshly built model of the same algorithm and settings."""
     import torch
+    from stable_baselines3.common.save_util import recursive_getattr
 
     state_dicts, tensors = model._get_torch_save_params()
     model.policy.load_state_dict(blob["policy"])
     for name in state_dicts:
         if name != "policy":
             key = f"sb3/{name}" if f"sb3/{name}" in blob else _LEGACY_KEYS.get(name, f"sb3/{name}")
-            _attr(model, name).load_state_dict(blob[key])
+            recursive_getattr(model, name).load_state_dict(blob[key])
     with torch.no_grad():
         for name in tensors:  # in place: the optimizer that trains the tensor keeps it
-            _attr(model, name).copy_(blob[f"sb3/{name}"])
+            recursive_getattr(model, name).copy_(blob[f"sb3/{name}"])
 
 
 def _buffer_arrays(buffer) -> dict[str, np.ndarray]:
