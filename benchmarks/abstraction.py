@@ -66,7 +66,7 @@ def frozen_hit_rate(core: Necsa, episodes) -> float:
 
 def measure(task: str, steps: int, seed: int = 0) -> dict:
     env = make_env(task)
-    preset_core = build_core(TrainConfig(env=task, seed=seed), env)
+    preset_core = build_core(TrainConfig.make(env=task, seed=seed), env)
     c = preset_core.config
     auto = Necsa(c.low, c.high, grid=c.grid, order=c.order, epsilon=c.epsilon, projection_dim="auto", seed=seed,
                  score_range=c.score_range, calibration_steps=steps)  # fmt: skip

@@ -363,14 +363,14 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
             arch = dict(net_arch=[256, 256])
             if name in ("EMAC-DDPG", "NECSA-critic-DDPG"):  # a memory in the critic's loss, on EMAC's DDPG
                 kind = EmacMethod if name == "EMAC-DDPG" else NecsaCriticMethod
-                method = kind(TrainConfig(env="Hopper-v5", method=kind.name).resolved(), env)
+                method = kind(TrainConfig.make(env="Hopper-v5", method=kind.name), env)
                 cls, bkw = method.sb3_buffer()
                 model = HookedDDPG("MlpPolicy", env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
                                    hooks=method.learner_hooks(), learning_rate=1e-3, batch_size=256,
                                    policy_kwargs=arch, **kw)  # fmt: skip
                 method.attach(model)
             elif name == "GEM-TD3":
-                method = GemMethod(TrainConfig(env="Hopper-v5", method="gem").resolved(), env)
+                method = GemMethod(TrainConfig.make(env="Hopper-v5", method="gem"), env)
                 cls, bkw = method.sb3_buffer()
                 learner, extra = method.sb3_learner()
                 model = learner(extra["policy"], env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,

@@ -10,10 +10,7 @@ import numpy as np
 
 from necsa import __version__
 from necsa.core import Necsa
-from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
-from necsa.experiments.backbones.drqv2_tasks import DRQV2_SCHEDULES
-from necsa.experiments.config import ALGOS, DEVICES, MEASURES, METHOD_NAMES, MODES, REVISIONS
-from necsa.experiments.methods.gem import PAIRINGS
+from necsa.experiments.config import ALGOS, DEVICES, METHOD_NAMES
 from necsa.io import open_regular
 from necsa.logs import show_messages
 
@@ -93,13 +90,12 @@ def _int_or_auto(text: str) -> int | str:
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a method (NECSA, EMAC, GEM, or none: the plain baseline) on a backbone: TD3/DDPG on MuJoCo, DQN/Rainbow on
     Atari, DrQ-v2 on DMC."""
-    import dataclasses
     import tomllib
 
-    from necsa.experiments.config import TrainConfig, config_from_record
+    from necsa.experiments.config import config_from_record
     from necsa.experiments.train import resume, train
 
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    fields = set(config_flags())
     if args.no_necsa:
         if args.method not in (None, "none"):
             raise ValueError(f"--no-necsa is --method none: it contradicts --method {args.method} (give one of them)")
@@ -217,99 +213,61 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-# help of each TrainConfig setting's flag; every field has a flag (add_config_flags), help or not
-FLAG_HELP = {
-    "env": "Gymnasium task, e.g. Hopper-v5",
-    "algo": "backbone: td3 or ddpg (MuJoCo; default: the method's, td3, EMAC ddpg), dqn or rainbow (Atari), "
-    "drqv2 (DMControl pixels)",
-    "method": "necsa (default), emac (EMAC, Kuznetsov & Filchenkov 2021), gem (GEM, Hu et al. 2021), necsa-critic "
-    "(NECSA's pattern memory as a critic target, EMAC's way) or none (the plain backbone)",
-    "steps": "env steps (default 100000); DrQ-v2: env frames",
-    "out": "run directory (default runs/ENV-[METHOD-]ALGO-SEED)",
-    "preset": "authors (default: the authors' effective values) or paper",
-    "mode": "default state_action; Atari, DMControl: hidden",
-    "measure": "score patterns by returns (NECSA) or critic Q",
-    "projection_dim": "project x to D dimensions first; auto: choose on the random warm-up (SPEC 12)",
-    "projection_rule": "how a fixed projection is drawn and bounded (SPEC 2): gaussian (the paper), uniform (the "
-    "DrQ-v2 fork; the DMControl authors preset's)",
-    "target_hit_rate": "auto: the hit rate aimed for (0.2)",
-    "calibration_steps": "auto: steps to calibrate on (default: the random start steps)",
-    "bounds": "grid observations in [-B, B] (overrides the preset)",
-    "score_range": "initial return range of the scores (authors preset: 0,1000 MuJoCo, 0,1 Atari; paper: seen)",
-    "baseline": "what a window's score is compared with (SPEC 10; all)",
-    "baseline_rate": "behaviour baseline's EMA rate (0.05)",
-    "form": "additive (the paper) or potential-based shaping (SPEC 10)",
-    "backoff": "revise by the longest order 1..m in memory (SPEC 10)",
-    "prior": "n0 pseudo-occurrences at the mean return (SPEC 10; 0)",
-    "memory_capacity": "keep at most this many patterns, least recently updated evicted (SPEC 11; default unbounded)",
-    "eval_every": "default 5000",
-    "eval_episodes": "default 10",
-    "learning_starts": "random steps before learning (10000; DQN 5000; EMAC: the authors' per task)",
-    "learning_rate": "3e-4; DQN 1e-4; EMAC 1e-3",
-    "train_freq": "env steps per gradient step (1; DQN 4)",
-    "n_steps": "DQN: n-step returns (3)",
-    "target_update": "DQN: steps between target updates (500)",
-    "exploration_steps": "DQN: epsilon 1 -> 0.05 over (min(1M, steps/10)); DrQ-v2: std 1 -> 0.1",
-    "schedule": "DrQ-v2's exploration schedule: official (DrQ-v2's per task, default) or fork (the NECSA fork's: "
-    "std 1 -> 0.1 over 1M frames on every task, 500k-frame budget)",
-    "hidden_sizes": "MLP layer sizes (default 256 256; GEM 400 300)",
-    "gradient_steps": "gradient steps per update (1; GEM 200 every 100 env steps)",
-    "gem_pairing": "GEM's critic targets: broadcast (their code: every critic on R_A and R_B, default) or paired "
-    "(critics 1-2 on R_A, 3-4 on R_B)",
-    "gamma": "discount (0.99)",
-    "tau": "target networks' update rate (0.005; DrQ-v2 0.01)",
-    "exploration_noise": "TD3/DDPG: std of the Gaussian action noise, in units of the action range (0.1)",
-    "timeout_terminal": "treat a time-limit step as terminal, as the EMAC authors' buffer (default: SB3's "
-    "bootstrapping there)",
-    "emac_alpha": "EMAC: weight of the memory term in the critic loss (the authors' per task; 0.1)",
-    "emac_k": "EMAC: nearest neighbours a lookup averages (2; Swimmer 1)",
-    "emac_beta": "EMAC: prioritised replay's exponent, 0: uniform (Hopper 0.1, Walker2d 0.5; else 0)",
-    "emac_key_dim": "EMAC: dimensions of the random projection of [s; a] (4)",
-    "critic_alpha": "necsa-critic: weight of the pattern memory's term in the critic loss (EMAC's per task: "
-    "Hopper 0.05, Walker2d 0.1; else 0.1)",
-    "checkpoint_every": "default 10000, 0: none",
-    "threads": "torch threads (default 1)",
-    "device": "torch device: auto (default: CUDA where there is one), cpu, cuda",
-    "quiet": "no progress bar",
-}
-# the choices of settings typed str whose values come from a list
-_CHOICES = {
-    "algo": ALGOS, "method": METHOD_NAMES, "mode": MODES, "revision": REVISIONS, "measure": MEASURES,
-    "device": DEVICES, "projection_rule": PROJECTION_RULES, "baseline": BASELINES, "form": FORMS,
-    "schedule": tuple(DRQV2_SCHEDULES), "gem_pairing": PAIRINGS,
-}  # fmt: skip
 _METAVARS = {"projection_dim": "D|auto", "score_range": "LO,HI|seen"}
 
 
+def config_flags() -> dict[str, tuple[type, tuple, str]]:
+    """Every setting a run takes, by flat name: the owning class, its annotation's types and its help
+    (the run's own settings first, then each backbone's and each method's in registry order; a
+    setting several owners declare is one flag, with the first owner's help)."""
+    from necsa.experiments import registry
+    from necsa.experiments.config import OWN, TrainConfig
+    from necsa.experiments.settings import field_help, field_kinds
+
+    out: dict[str, tuple[type, tuple, str]] = {}
+    classes = [TrainConfig] + [registry.settings_class(e) for e in (*registry.BACKBONES.values(),
+                                                                      *registry.METHODS.values())]  # fmt: skip
+    for cls in classes:
+        helps = field_help(cls)
+        for name, kinds in field_kinds(cls).items():
+            if cls is TrainConfig and name not in OWN:
+                continue
+            out.setdefault(name, (cls, kinds, helps.get(name, "")))
+    return out
+
+
 def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    """One flag per :class:`~necsa.experiments.config.TrainConfig` setting (``--learning-rate`` for
-    ``learning_rate``), typed from the field; every flag defaults to None (the setting's own default)."""
-    import dataclasses
-    import types
-    import typing
+    """One flag per setting of :func:`config_flags` (``--learning-rate`` for ``learning_rate``), typed
+    from its field, its help the field's docstring, its choices a ``Literal``'s, grouped by who reads
+    it (``--help`` says); every flag defaults to None (the setting's own default)."""
+    from necsa.experiments import registry
+    from necsa.experiments.config import ALGOS, METHOD_NAMES
+    from necsa.experiments.settings import choices
 
-    from necsa.experiments.config import TrainConfig
-
-    hints = typing.get_type_hints(TrainConfig)
-    for f in dataclasses.fields(TrainConfig):
-        flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
-        union = typing.get_origin(hint) in (typing.Union, types.UnionType)
-        kinds = set(typing.get_args(hint)) - {type(None)} if union else {hint}
-        kw: dict = {"dest": f.name, "help": FLAG_HELP.get(f.name)}
-        if kinds == {bool}:
+    every = [f"--algo {b}" for b in registry.BACKBONES]
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for name, (_cls, kinds, help_) in config_flags().items():
+        readers = registry.readers(name)
+        title = "read by " + ("every backbone" if readers == every else ", ".join(readers)) if readers else "the run"
+        if title not in groups:
+            groups[title] = parser.add_argument_group(title)
+        kinds = tuple(k for k in kinds if k is not type(None))
+        kw: dict = {"dest": name, "help": help_ or None}
+        allowed = choices(kinds) or {"algo": ALGOS, "method": METHOD_NAMES}.get(name, ())
+        if kinds == (bool,):
             kw.update(action="store_const", const=True)
-        elif any(typing.get_origin(k) is tuple for k in kinds):
+        elif any(getattr(k, "__origin__", None) is tuple for k in kinds):
             kw.update(type=int, nargs="+")
-        elif kinds == {int, str}:
-            kw.update(type=_int_or_auto, metavar=_METAVARS.get(f.name))
+        elif set(kinds) == {int, str}:
+            kw.update(type=_int_or_auto, metavar=_METAVARS.get(name))
+        elif allowed:
+            kw.update(type=str, choices=allowed)
         else:
             (kind,) = kinds
             kw["type"] = kind if kind in (int, float) else str
-            if f.name in _CHOICES:
-                kw["choices"] = _CHOICES[f.name]
-            elif f.name in _METAVARS:
-                kw["metavar"] = _METAVARS[f.name]
-        parser.add_argument(flag, **kw)
+            if name in _METAVARS:
+                kw["metavar"] = _METAVARS[name]
+        groups[title].add_argument("--" + name.replace("_", "-"), **kw)
 
 
 class _Parser(argparse.ArgumentParser):

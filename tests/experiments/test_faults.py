@@ -134,7 +134,7 @@ def test_report_refuses_damaged_and_partial_logs(tmp_path, capsys):
     from necsa.experiments.train import TrainConfig, train
 
     small = dict(env="InvertedPendulum-v5", steps=300, learning_starts=100, eval_every=100, eval_episodes=1)
-    run = train(TrainConfig(**small, hidden_sizes=(16,), batch_size=16, quiet=True, out=str(tmp_path / "r")))
+    run = train(TrainConfig.make(**small, hidden_sizes=(16,), batch_size=16, quiet=True, out=str(tmp_path / "r")))
     eval_csv = run / "eval.csv"
     good = eval_csv.read_text()
     # a finished run whose last row was cut in half: an error naming the file and the line
@@ -187,7 +187,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, capfd)
     from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, same_policy
 
     settings = dict(SMALL, steps=2000, checkpoint_every=500)
-    whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
+    whole = train(TrainConfig.make(**settings, out=str(tmp_path / "whole")))
     killed = tmp_path / "killed"
     argv = ["train", "--out", str(killed)] + [
         f"--{k.replace('_', '-')}={v}" for k, v in settings.items() if k not in ("hidden_sizes", "quiet")

@@ -152,7 +152,7 @@ def test_train_and_sweep_refuse_a_run_directory_another_process_writes(held, cap
     assert main([*TRAIN_OK, *TINY, "--out", str(run_dir)]) == 2
     err = capsys.readouterr().err
     assert f"is being written by pid {pid} on " in err and "since" in err
-    config = TrainConfig(env="InvertedPendulum-v5", steps=300, out=str(run_dir), quiet=True)
+    config = TrainConfig.make(env="InvertedPendulum-v5", steps=300, out=str(run_dir), quiet=True)
     assert run_one(config) == "busy"
     assert tree(run_dir) == before  # neither wrote anything
 
@@ -216,7 +216,8 @@ def test_resume_refuses_a_config_that_no_longer_matches_its_checkpoint(interrupt
     shutil.copytree(interrupted, run_dir)
     path = run_dir / "config.json"
     record = json.loads(path.read_text())
-    record[field] = value
+    owner = next((part for part in record["settings"].values() if field in part), record)  # nested by owner
+    owner[field] = value
     path.write_text(json.dumps(record))
     before = files(run_dir)
     assert main(["train", "--resume", str(run_dir), "--quiet"]) == 2
@@ -251,8 +252,7 @@ def _fake_run(run_dir: Path, seed: int = 0, **settings) -> None:
     from necsa.experiments.train import TrainConfig
 
     run_dir.mkdir(parents=True)
-    config = TrainConfig(env="InvertedPendulum-v5", seed=seed, steps=1000, **settings).resolved()
-    record = dataclasses.asdict(config)
+    record = TrainConfig.make(env="InvertedPendulum-v5", seed=seed, steps=1000, **settings).to_record()
     (run_dir / "config.json").write_text(json.dumps(record))
     (run_dir / "eval.csv").write_text("step,mean,std,min,max\n500,10,0,10,10\n1000,20,0,20,20\n")
     (run_dir / "summary.json").write_text("{}")

@@ -270,8 +270,8 @@ def test_a_score_range_is_kept_exactly_as_typed(typed, stored, core_range):
     from necsa.experiments.config import TrainConfig
     from necsa.experiments.methods.necsa import build_core
 
-    config = TrainConfig(env="Hopper-v5", score_range=typed).resolved()
-    assert config.score_range == stored
+    config = TrainConfig.make(env="Hopper-v5", score_range=typed)
+    assert config.method_settings.score_range == stored
     assert tuple(build_core(config, gym.make("Hopper-v5")).config.score_range) == core_range
 
 
@@ -310,7 +310,7 @@ def test_a_crossed_setting_no_method_of_the_sweep_reads_is_refused(tmp_path, cap
         argv = ["sweep", "--file", str(spec)]
     assert main([*argv, "--dry-run", "--out", str(tmp_path / "S")]) == 2
     err = capsys.readouterr().err
-    assert "no method of this sweep reads it (--method emac does)" in err
+    assert "no run of this sweep reads it (--method emac does)" in err
     assert not (tmp_path / "S").exists()
 
 
@@ -318,7 +318,7 @@ def test_a_sweeps_progress_counts_each_running_runs_steps(tmp_path):
     from necsa.experiments.config import TrainConfig
     from necsa.experiments.sweep import steps_done
 
-    config = TrainConfig(env="InvertedPendulum-v5", out=str(tmp_path / "r"))
+    config = TrainConfig.make(env="InvertedPendulum-v5", out=str(tmp_path / "r"))
     assert steps_done(config) == 0  # not started
     (tmp_path / "r").mkdir()
     rows = "".join(f"{s},1.0,1.0,10,0,0,0,0,0,0\n" for s in range(10, 5001, 10))
@@ -516,8 +516,8 @@ def test_thread_counts_outside_what_a_process_can_hold_are_refused(threads):
     from necsa.experiments.config import TrainConfig
 
     with pytest.raises(ValueError, match=r"--threads must be in \[1, 256\]"):
-        TrainConfig(env="InvertedPendulum-v5", threads=threads).resolved().validate()
-    TrainConfig(env="InvertedPendulum-v5", threads=256).resolved().validate()
+        TrainConfig.make(env="InvertedPendulum-v5", threads=threads)
+    TrainConfig.make(env="InvertedPendulum-v5", threads=256)
 
 
 def test_a_run_that_stopped_before_its_first_checkpoint_can_be_rerun_with_other_settings(tmp_path, capsys):
@@ -536,7 +536,7 @@ def test_a_run_that_stopped_before_its_first_checkpoint_can_be_rerun_with_other_
     assert main([*base, "--learning-starts", "200"]) == 0
     err = capsys.readouterr().err
     assert err.count("never reached a checkpoint or logged a row: replacing it") == 1
-    assert json.loads((out / "config.json").read_text())["learning_starts"] == 200
+    assert json.loads((out / "config.json").read_text())["settings"]["ddpg"]["learning_starts"] == 200
     assert sorted(p.name for p in (out / "tb").iterdir()) == ["run_1", "sb3_1"]  # the failed start's (_1) are gone
     # a run with a logged row (or a checkpoint) is never replaced by other settings
     (out / "summary.json").unlink()
@@ -577,9 +577,9 @@ def test_a_fixed_method_setting_goes_to_its_methods_runs_only(tmp_path):
     """Red-team D35: TOML ``method = ["emac", "none"]`` with ``[fixed] emac_alpha = 0.5`` was refused
     ("belongs to --method emac, not to this --method none run"); a fixed setting that no method of the
     sweep reads is refused by name, as a crossed one is."""
-    runs = {c.method: c for c in _expand(tmp_path, methods=["emac", "none"], emac_alpha=0.5)}
-    assert runs["emac"].emac_alpha == 0.5 and runs["none"].emac_alpha is None
-    with pytest.raises(ValueError, match=r"setting emac_k: no method of this sweep reads it \(--method emac does\)"):
+    runs = {c.method: c.flat() for c in _expand(tmp_path, methods=["emac", "none"], emac_alpha=0.5)}
+    assert runs["emac"]["emac_alpha"] == 0.5 and "emac_alpha" not in runs["none"]
+    with pytest.raises(ValueError, match=r"setting emac_k: no run of this sweep reads it \(--method emac does\)"):
         _expand(tmp_path, methods=["necsa", "none"], emac_k=3)
 
 

@@ -20,25 +20,46 @@ from necsa.experiments import registry
 from necsa.experiments.config import TrainConfig, config_from_record
 from necsa.experiments.methods.base import Method
 from necsa.experiments.methods.emac import EMAC_TASKS, emac_buffer_class, memory_returns
+from necsa.experiments.settings import Settings
 from necsa.experiments.train import train
-from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, read_csv, same_policy, tb_scalars
+from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, read_csv, recorded, same_policy, tb_scalars
 
 SRC = Path(__file__).resolve().parents[2] / "src" / "necsa"
 
 
 # ----------------------------------------------------------------------------------------- the registry
-def test_every_registry_row_loads_and_names_real_settings():
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+def test_every_registry_row_loads_and_declares_its_settings():
+    from necsa.experiments.config import OWN
+    from necsa.experiments.settings import Settings, field_help
+
+    for entry in (*registry.BACKBONES.values(), *registry.METHODS.values()):
+        cls = registry.settings_class(entry)
+        assert issubclass(cls, Settings) and dataclasses.is_dataclass(cls)
+        assert not set(cls.names()) & OWN  # a run's own setting is nobody's
+        helps = field_help(cls)
+        assert all(helps.get(name) for name in cls.names()), f"{cls.__name__}: a setting without help"
     for entry in registry.BACKBONES.values():
         cls = registry.load(entry.target)
         assert all(callable(getattr(cls, name, None)) for name in ("train", "evaluate", "save", "restore"))
-        assert set(entry.defaults) <= fields
     for entry in registry.METHODS.values():
         assert issubclass(registry.load(entry.target), Method)
-        assert set(entry.settings) <= fields and set(entry.algos) <= set(registry.BACKBONES)
-        assert entry.default_algo in entry.algos
-        if entry.defaults:
-            assert set(registry.load(entry.defaults)("Hopper-v5", entry.default_algo)) <= fields
+        assert set(entry.algos) <= set(registry.BACKBONES) and entry.default_algo in entry.algos
+        for algo in entry.algos:  # a name is one owner's on every pair: flat flags route without doubt
+            both = set(registry.setting_names(entry)) & set(registry.setting_names(registry.backbone(algo)))
+            assert not both, (entry.name, algo, both)
+
+
+def test_literal_choices_are_the_cores():
+    """The settings' Literal choices (the CLI's) are the values the core and the task table accept."""
+    from necsa.core.necsa import BASELINES, FORMS, PROJECTION_RULES
+    from necsa.experiments.backbones.drqv2_tasks import DRQV2_SCHEDULES, DrQv2Settings
+    from necsa.experiments.methods.necsa import NecsaSettings
+    from necsa.experiments.settings import choices, field_kinds
+
+    kinds = field_kinds(NecsaSettings)
+    for name, values in (("baseline", BASELINES), ("form", FORMS), ("projection_rule", PROJECTION_RULES)):
+        assert set(choices(kinds[name])) == set(values)
+    assert set(choices(field_kinds(DrQv2Settings)["schedule"])) == set(DRQV2_SCHEDULES)
 
 
 def test_labels_name_the_method_and_the_backbone():
@@ -53,8 +74,10 @@ def test_labels_name_the_method_and_the_backbone():
 def test_every_setting_has_a_train_flag():
     train_parser = build_parser()._subparsers._group_actions[0].choices["train"]
     dests = {a.dest for a in train_parser._actions}
-    missing = {f.name for f in dataclasses.fields(TrainConfig)} - dests
-    assert not missing, f"TrainConfig fields with no necsa train flag: {missing}"
+    from necsa.experiments.config import known_settings
+
+    missing = known_settings() - dests  # the run's own settings and every method's and backbone's
+    assert not missing, f"settings with no necsa train flag: {missing}"
     args = train_parser.parse_args(["--gamma", "0.9", "--tau", "0.01", "--exploration-noise", "0.2", "--backoff"])
     assert (args.gamma, args.tau, args.exploration_noise, args.backoff) == (0.9, 0.01, 0.2, True)
 
@@ -104,26 +127,29 @@ def test_records_written_before_methods_read_as_methods():
 
 
 def test_emac_resolves_to_the_authors_settings():
-    c = TrainConfig(env="Walker2d-v5", method="emac").resolved()
-    assert (c.algo, c.learning_rate, c.batch_size, c.learning_starts) == ("ddpg", 1e-3, 256, 3000)
-    assert (c.emac_alpha, c.emac_k, c.emac_beta) == EMAC_TASKS["Walker2d"][:3]
-    port = TrainConfig(env="Swimmer-v5", method="emac", algo="td3").resolved()
-    assert (port.learning_rate, port.emac_k, port.learning_starts) == (3e-4, 1, 1000)  # TD3's lr, EMAC's memory
-    other = TrainConfig(env="Ant-v5", method="emac", emac_alpha=0.3).resolved()
-    assert (other.emac_alpha, other.emac_beta) == (0.3, 0.0)  # a given value is kept; unknown task: defaults
+    c = TrainConfig.make(env="Walker2d-v5", method="emac")
+    b, m = c.backbone_settings, c.method_settings
+    assert (c.algo, b.learning_rate, b.batch_size, b.learning_starts) == ("ddpg", 1e-3, 256, 3000)
+    assert (m.emac_alpha, m.emac_k, m.emac_beta) == EMAC_TASKS["Walker2d"][:3]
+    port = TrainConfig.make(env="Swimmer-v5", method="emac", algo="td3").flat()
+    assert (port["learning_rate"], port["emac_k"], port["learning_starts"]) == (3e-4, 1, 1000)  # TD3's lr, EMAC's k
+    other = TrainConfig.make(env="Ant-v5", method="emac", emac_alpha=0.3).flat()
+    assert (other["emac_alpha"], other["emac_beta"]) == (0.3, 0.0)  # a given value is kept; unknown task: defaults
 
 
 @pytest.mark.parametrize(
     "settings, message",
     [
-        (dict(method="necsa", emac_alpha=0.1), "--emac-alpha belongs to --method emac"),
+        (dict(method="necsa", emac_alpha=0.1), "--emac-alpha is read by --method emac, not by this run"),
+        (dict(method="emac", grid=7), "--grid is read by --method necsa, --method necsa-critic, not by this run"),
+        (dict(method="none", algo="ddpg", target_update=100), "--target-update is read by --algo dqn, --algo rainbow"),
         (dict(method="emac", algo="dqn"), "--method emac runs on ddpg or td3"),
         (dict(method="gem2"), "--method must be one of"),
     ],
 )
 def test_a_setting_of_another_method_is_refused(settings, message):
     with pytest.raises(ValueError, match=message):
-        TrainConfig(env="Hopper-v5", **settings).resolved()
+        TrainConfig.make(env="Hopper-v5", **settings)
 
 
 def test_no_necsa_and_another_method_are_refused_together(tmp_path, capsys):
@@ -256,8 +282,8 @@ EMAC_SMALL = dict(SMALL, method="emac", steps=2000, learning_starts=300, checkpo
 
 
 def test_emac_run_fills_its_memory_and_resumes_identically(tmp_path):
-    whole = train(TrainConfig(**EMAC_SMALL, out=str(tmp_path / "whole")))
-    cfg = json.loads((whole / "config.json").read_text())
+    whole = train(TrainConfig.make(**EMAC_SMALL, out=str(tmp_path / "whole")))
+    cfg = recorded(whole)
     assert (cfg["method"], cfg["algo"], cfg["emac_beta"], cfg["learning_rate"]) == ("emac", "ddpg", 0.5, 1e-3)
     # the loss's two terms are logged beside it, and add up to it with the task's alpha
     logged = tb_scalars(whole / "tb" / "sb3_1")
@@ -285,7 +311,7 @@ def test_timeout_terminal_stores_truncations_as_terminal(tmp_path):
     from necsa.experiments.backbones.sb3 import SB3Backbone
 
     for flag in (False, True):
-        config = TrainConfig(**dict(EMAC_SMALL, timeout_terminal=flag), out=str(tmp_path)).resolved()
+        config = TrainConfig.make(**dict(EMAC_SMALL, timeout_terminal=flag), out=str(tmp_path))
         method = registry.load(registry.method("emac").target)(config, gym.make("InvertedPendulum-v5"))
         backbone = SB3Backbone(config, method, tmp_path)
         assert backbone.model.replay_buffer.handle_timeout_termination is not flag
@@ -405,8 +431,8 @@ GEM_SMALL = dict(SMALL, method="gem", steps=1500, learning_starts=500, hidden_si
 
 
 def test_gem_run_resumes_identically(tmp_path):
-    whole = train(TrainConfig(**GEM_SMALL, out=str(tmp_path / "whole")))
-    cfg = json.loads((whole / "config.json").read_text())
+    whole = train(TrainConfig.make(**GEM_SMALL, out=str(tmp_path / "whole")))
+    cfg = recorded(whole)
     assert (cfg["train_freq"], cfg["gradient_steps"], cfg["batch_size"], cfg["gem_pairing"]) == (
         100,
         200,
@@ -426,9 +452,21 @@ def test_gem_run_resumes_identically(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------- a method from outside
+@dataclasses.dataclass
+class HalvedSettings(Settings):
+    """The settings of the method below: its flag, help, default and check are these lines."""
+
+    halved_factor: float = 0.5
+    """what the env's reward is multiplied by"""
+
+    def check(self, config):
+        if not 0 <= self.halved_factor <= 1:
+            raise ValueError(f"--halved-factor must be in [0, 1], got {self.halved_factor}")
+
+
 class HalvedRewards(Method):
-    """A method written against the interface only (one class and one registry row): the pixel
-    backbones train on half the env's reward, and say so in episodes.csv."""
+    """A method written against the interface only (its class, its settings and one registry row):
+    the pixel backbones train on half the env's reward, and say so in episodes.csv."""
 
     name = "halved"
     logs_episodes = False
@@ -442,16 +480,36 @@ class HalvedRewards(Method):
     def revise_episode(self, features, rewards):
         HalvedRewards.calls.setdefault("revise_episode", []).append((features.shape, float(rewards.sum())))
         record = EpisodeRecord.plain(float(rewards.sum()), len(rewards))
-        return rewards * 0.5, dataclasses.replace(record, revised_return=float(rewards.sum()) * 0.5)
+        f = self.config.method_settings.halved_factor
+        return rewards * f, dataclasses.replace(record, revised_return=float(rewards.sum()) * f)
 
 
 @pytest.fixture
 def halved(monkeypatch):
     row = registry.MethodEntry("halved", "HALVED", f"{__name__}:HalvedRewards", ("drqv2", "rainbow"),
-                               default_algo="drqv2")  # fmt: skip
+                               settings=f"{__name__}:HalvedSettings", default_algo="drqv2")  # fmt: skip
     monkeypatch.setitem(registry.METHODS, "halved", row)
     HalvedRewards.calls.clear()
     return HalvedRewards.calls
+
+
+def test_a_methods_settings_come_from_its_class_alone(halved):
+    """A setting declared in the method's settings class is a flag with its help, a TOML key, a
+    nested field of config.json and checked by the class; other methods' runs refuse it by name."""
+    from necsa.cli import build_parser
+
+    env = "dm_control/cartpole-balance-v0"
+    config = TrainConfig.make(env=env, method="halved", halved_factor=0.25)
+    assert config.method_settings.halved_factor == 0.25
+    assert config.to_record()["settings"]["halved"] == {"halved_factor": 0.25}
+    assert config_from_record(config.to_record()) == config
+    train = build_parser()._subparsers._group_actions[0].choices["train"]
+    flag = next(a for a in train._actions if a.dest == "halved_factor")
+    assert flag.option_strings == ["--halved-factor"] and flag.help == "what the env's reward is multiplied by"
+    with pytest.raises(ValueError, match=r"--halved-factor must be in \[0, 1\], got 2"):
+        TrainConfig.make(env=env, method="halved", halved_factor=2)
+    with pytest.raises(ValueError, match="--halved-factor is read by --method halved, not by this run"):
+        TrainConfig.make(env=env, algo="drqv2", method="necsa", halved_factor=0.25)
 
 
 def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path, monkeypatch, halved):
@@ -463,7 +521,7 @@ def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path
     from tests.experiments.backbones.test_drqv2 import keep_backbone
 
     seen = keep_backbone(monkeypatch)
-    config = TrainConfig(env="dm_control/cartpole-balance-v0", method="halved", steps=2000, learning_starts=2000,
+    config = TrainConfig.make(env="dm_control/cartpole-balance-v0", method="halved", steps=2000, learning_starts=2000,
                          eval_every=1000, eval_episodes=1, batch_size=8, quiet=True, device="cpu",
                          out=str(tmp_path / "dmc"))  # fmt: skip
     run = train(config)
@@ -476,8 +534,8 @@ def test_a_new_method_runs_on_the_pixel_backbones_through_the_interface(tmp_path
     assert json.loads((run / "config.json").read_text())["method"] == "halved"
 
     pytest.importorskip("ale_py")
-    atari = TrainConfig(env="ALE/SpaceInvaders-v5", algo="rainbow", method="halved", steps=200, learning_starts=200,
-                        buffer_size=500, eval_every=200, eval_episodes=1, quiet=True,
+    atari = TrainConfig.make(env="ALE/SpaceInvaders-v5", algo="rainbow", method="halved", steps=200,
+                             learning_starts=200, buffer_size=500, eval_every=200, eval_episodes=1, quiet=True,
                         out=str(tmp_path / "atari"))  # fmt: skip
     train(atari)
     assert halved["tianshou_buffer"] == (500, (4, 84, 84), ["alpha", "beta", "ignore_obs_next"])
@@ -492,7 +550,7 @@ def test_a_method_returning_the_wrong_rewards_stops_with_a_clear_error(tmp_path,
     pytest.importorskip("dm_control")
     row = registry.MethodEntry("short", "SHORT", f"{__name__}:ShortRewards", ("drqv2",), default_algo="drqv2")
     monkeypatch.setitem(registry.METHODS, "short", row)
-    config = TrainConfig(env="dm_control/cartpole-balance-v0", method="short", steps=1000, learning_starts=1000,
+    config = TrainConfig.make(env="dm_control/cartpole-balance-v0", method="short", steps=1000, learning_starts=1000,
                          eval_every=1000, eval_episodes=1, quiet=True, device="cpu",
                          out=str(tmp_path / "r"))  # fmt: skip
     with pytest.raises(ValueError, match=r"one finite reward per step of the episode \(500\), got \(499,\)"):

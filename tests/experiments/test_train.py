@@ -6,6 +6,7 @@ import csv
 import hashlib
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,7 +34,7 @@ def read_csv(path):
 
 
 def test_necsa_run_revises_and_logs(tmp_path):
-    run = train(TrainConfig(**SMALL, out=str(tmp_path / "necsa")))
+    run = train(TrainConfig.make(**SMALL, out=str(tmp_path / "necsa")))
     evals = read_csv(run / "eval.csv")
     assert [int(r["step"]) for r in evals] == [400, 800, 1200]
     eps = read_csv(run / "episodes.csv")
@@ -53,7 +54,7 @@ def test_necsa_run_revises_and_logs(tmp_path):
 
 
 def test_baseline_run_revises_nothing(tmp_path):
-    run = train(TrainConfig(**SMALL, method="none", out=str(tmp_path / "td3")))
+    run = train(TrainConfig.make(**SMALL, method="none", out=str(tmp_path / "td3")))
     eps = read_csv(run / "episodes.csv")
     assert len(eps) > 10
     assert all(r["raw_return"] == r["revised_return"] for r in eps)
@@ -70,7 +71,7 @@ def test_episode_mode_buffer_matches_core(tmp_path):
     from necsa.adapters.sb3 import NecsaReplayBuffer
     from necsa.experiments.train import build_core
 
-    cfg = TrainConfig(**SMALL).resolved()
+    cfg = TrainConfig.make(**SMALL)
     env = gym.make(cfg.env)
     core = build_core(cfg, env)
     model = TD3(
@@ -143,6 +144,14 @@ def tb_scalars(directory) -> dict[str, np.ndarray]:
     }
 
 
+def recorded(run_dir) -> dict:
+    """A run's ``config.json`` with its settings, nested by owner, read flat beside the rest."""
+    record = json.loads((Path(run_dir) / "config.json").read_text())
+    for part in record.pop("settings").values():
+        record.update(part)
+    return record
+
+
 def same_policy(a, b):
     import torch
 
@@ -171,8 +180,10 @@ def kill_after_first_checkpoint(argv, run_dir, checkpoints=1):
 @pytest.mark.parametrize("necsa, revision", [(True, "episode"), (True, "sample"), (False, "episode")])
 def test_resume_after_sigkill_is_identical(tmp_path, necsa, revision):
     """Kill a run with SIGKILL after its first checkpoint, resume it: same logs, same final policy."""
-    settings = dict(SMALL, steps=2000, checkpoint_every=500, method="necsa" if necsa else "none", revision=revision)
-    whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
+    settings = dict(SMALL, steps=2000, checkpoint_every=500, method="necsa" if necsa else "none")
+    if necsa:
+        settings["revision"] = revision  # (a NECSA setting: the plain backbone's run refuses it)
+    whole = train(TrainConfig.make(**settings, out=str(tmp_path / "whole")))
     assert not (whole / "checkpoints").exists()  # a finished run keeps no checkpoints
 
     killed = tmp_path / "killed"
@@ -258,7 +269,7 @@ def test_a_resumed_run_writes_the_tensorboard_scalars_of_one_that_ran_through(tm
     from necsa.experiments.run import execute
 
     def config(name):
-        return TrainConfig(env="Pendulum-v1", method="none", steps=3000, eval_every=250, eval_episodes=1,
+        return TrainConfig.make(env="Pendulum-v1", method="none", steps=3000, eval_every=250, eval_episodes=1,
                            checkpoint_every=700, quiet=True, out=str(tmp_path / name))  # fmt: skip
 
     whole = execute(config("whole"), _CountingBackbone, Method(config("whole")), resume=False)
@@ -277,7 +288,7 @@ def test_a_resumed_run_writes_the_tensorboard_scalars_of_one_that_ran_through(tm
 
 
 def test_resume_refuses_new_settings(tmp_path, capsys):
-    run = train(TrainConfig(**dict(SMALL, steps=100, learning_starts=50, eval_every=50), out=str(tmp_path / "r")))
+    run = train(TrainConfig.make(**dict(SMALL, steps=100, learning_starts=50, eval_every=50), out=str(tmp_path / "r")))
     (run / "summary.json").unlink()
     assert main(["train", "--resume", str(run), "--grid", "4"]) == 2
     assert "grid cannot change" in capsys.readouterr().err
@@ -296,7 +307,7 @@ def test_half_written_checkpoints_are_ignored(tmp_path):
 
 
 def test_q_measure_run_scores_patterns_by_the_critic(tmp_path):
-    run = train(TrainConfig(**SMALL, measure="q", out=str(tmp_path / "q")))
+    run = train(TrainConfig.make(**SMALL, measure="q", out=str(tmp_path / "q")))
     core = Necsa.load(run / "necsa_memory.npz")
     eps = read_csv(run / "episodes.csv")
     returns = [float(r["raw_return"]) for r in eps]
@@ -304,7 +315,7 @@ def test_q_measure_run_scores_patterns_by_the_critic(tmp_path):
     # the range is that of the critic's window values, not of the episode returns
     assert (core.memory.g_min, core.memory.g_max) != (min(returns), max(returns))
     assert any(float(r["mean_abs_delta"]) > 0 for r in eps)
-    assert json.loads((run / "config.json").read_text())["measure"] == "q"
+    assert json.loads((run / "config.json").read_text())["settings"]["necsa"]["measure"] == "q"
 
 
 @pytest.mark.parametrize("revision", ["episode", "sample"])
@@ -314,7 +325,7 @@ def test_auto_abstraction_checkpointed_while_calibrating_resumes_identically(tmp
     settings = dict(SMALL, steps=1600, checkpoint_every=500, projection_dim="auto", calibration_steps=700,
                     revision=revision)  # fmt: skip
     caplog.set_level(logging.INFO, logger="necsa")
-    whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
+    whole = train(TrainConfig.make(**settings, out=str(tmp_path / "whole")))
     assert [r.levelname for r in caplog.records if "auto abstraction: " in r.getMessage()] == ["INFO"]
     cal = json.loads((whole / "config.json").read_text())["calibration"]
     assert cal["steps"] >= 700 and cal["chosen_dim"] in (None, 4, 3, 2) and len(cal["candidates"]) >= 2

@@ -8,9 +8,8 @@ a temporary directory, which is ignored and cleaned up; the newest :data:`KEEP` 
 kept, and :func:`latest_checkpoint` skips (and names) one that fails its manifest.
 
 The rest is the state a checkpoint needs from outside the learner, in JSON-able values and arrays
-(no pickle): a Gymnasium env's (:func:`env_state`: MuJoCo physics through ``mj_getState``, the ALE's
-emulator, a classic-control ``state``, the time limit, Monitor, episodic-life and frame-stack
-wrappers) and the global numpy and Python RNGs (:func:`global_rng_state`).
+(no pickle): the global numpy and Python RNGs (:func:`global_rng_state`) and torch's; an env's
+state is its family's (:meth:`necsa.experiments.envs.EnvFamily.state`).
 """
 
 from __future__ import annotations
@@ -38,8 +37,6 @@ __all__ = [
     "MANIFEST",
     "bitgen_state",
     "check_checkpoint",
-    "check_env_savable",
-    "env_state",
     "global_rng_state",
     "CheckpointUnreadable",
     "checkpoint_dirs",
@@ -47,7 +44,6 @@ __all__ = [
     "load_npz",
     "load_torch",
     "remove_checkpoints",
-    "set_env_state",
     "set_global_rng_state",
     "set_torch_rng_state",
     "torch_rng_state",
@@ -59,101 +55,7 @@ log = logging.getLogger(__name__)  # under "necsa": the CLI shows it, a Python c
 CHECKPOINT_VERSION = 1
 
 
-# ----------------------------------------------------------------------------------------- envs
-def _layers(env) -> list:
-    """The wrapper chain of a Gymnasium env, outermost first, the base env last."""
-    out = [env]
-    while hasattr(out[-1], "env"):
-        out.append(out[-1].env)
-    return out
-
-
-def _is_mujoco(base) -> bool:
-    return hasattr(base, "model") and hasattr(base, "data") and type(base.data).__module__.startswith("mujoco")
-
-
-def _is_ale(base) -> bool:
-    return hasattr(base, "ale") and type(base.ale).__module__.startswith("ale_py")
-
-
-def check_env_savable(env) -> None:
-    """Raise a ValueError naming the fix when this env's state cannot go into a checkpoint."""
-    base = _layers(env)[-1]
-    classic = type(base).__module__.startswith("gymnasium.envs.classic_control")  # its state is set at reset
-    if not (_is_mujoco(base) or _is_ale(base) or classic or isinstance(getattr(base, "state", None), np.ndarray)):
-        raise ValueError(
-            f"checkpoints need an env whose state can be saved (MuJoCo, Atari or classic control), "
-            f"not {type(base).__name__}: pass --checkpoint-every 0"
-        )
-
-
-def env_state(env) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """A snapshot of a Gymnasium env: JSON-able values and arrays.
-
-    The base env's RNG and its state (MuJoCo physics through ``mj_getState``, the ALE's emulator and
-    RNG through ``cloneState``, or a classic-control ``state``), and the wrappers that keep state
-    between steps: time limit, Monitor, episodic life, frame stack.
-    """
-    layers = _layers(env)
-    base = layers[-1]
-    out: dict[str, Any] = {"np_random": bitgen_state(base.np_random)}
-    arrays: dict[str, np.ndarray] = {}
-    if _is_mujoco(base):
-        import mujoco
-
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        s = np.empty(mujoco.mj_stateSize(base.model, spec))
-        mujoco.mj_getState(base.model, base.data, s, spec)
-        arrays["mujoco"] = s
-    elif _is_ale(base):
-        arrays["ale"] = np.frombuffer(base.ale.cloneState(include_rng=True).serialize(), dtype=np.uint8)
-    else:
-        arrays["state"] = np.asarray(base.state, dtype=np.float64)
-    for layer in layers[:-1]:
-        name = type(layer).__name__
-        if hasattr(layer, "_elapsed_steps"):
-            out["elapsed_steps"] = layer._elapsed_steps
-        if name == "Monitor":
-            out["monitor"] = {"rewards": list(map(float, layer.rewards)), "total_steps": layer.total_steps}
-        if name == "EpisodicLifeEnv":
-            out["episodic_life"] = {"lives": int(layer.lives), "was_real_done": bool(layer.was_real_done)}
-        if name == "FrameStackObservation":
-            arrays["frame_stack"] = np.stack(list(layer.obs_queue))
-    return out, arrays
-
-
-def set_env_state(env, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
-    """Restore :func:`env_state` into an env that has been reset once (so its wrappers allow steps)."""
-    from collections import deque
-
-    layers = _layers(env)
-    base = layers[-1]
-    base.np_random.bit_generator.state = state["np_random"]
-    if "mujoco" in arrays:
-        import mujoco
-
-        mujoco.mj_setState(base.model, base.data, arrays["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
-    elif "ale" in arrays:
-        import ale_py
-
-        base.ale.restoreState(ale_py.ALEState(arrays["ale"].tobytes()))
-    else:
-        base.state = arrays["state"].astype(base.state.dtype)
-    for layer in layers[:-1]:
-        name = type(layer).__name__
-        if hasattr(layer, "_elapsed_steps") and "elapsed_steps" in state:
-            layer._elapsed_steps = state["elapsed_steps"]
-        if name == "Monitor" and "monitor" in state:
-            layer.rewards = list(state["monitor"]["rewards"])
-            layer.total_steps = state["monitor"]["total_steps"]
-            layer.needs_reset = False
-        if name == "EpisodicLifeEnv" and "episodic_life" in state:
-            layer.lives = state["episodic_life"]["lives"]
-            layer.was_real_done = state["episodic_life"]["was_real_done"]
-        if name == "FrameStackObservation" and "frame_stack" in arrays:
-            layer.obs_queue = deque(list(arrays["frame_stack"]), maxlen=layer.stack_size)
-
-
+# ----------------------------------------------------------------------------------------- RNGs
 def bitgen_state(gen: np.random.Generator) -> dict:
     """The state of a numpy Generator's bit generator (JSON-able)."""
     return gen.bit_generator.state

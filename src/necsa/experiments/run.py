@@ -1,6 +1,6 @@
 """The run layer: what every training run shares, whichever backbone trains it.
 
-A run directory holds ``config.json`` (the resolved :class:`~necsa.experiments.train.TrainConfig`,
+A run directory holds ``config.json`` (the resolved :class:`~necsa.experiments.train.TrainConfig`, nested by owner;
 the NECSA core's settings, library versions), ``eval.csv`` and ``episodes.csv`` (flushed after each
 row), TensorBoard logs under ``tb/``, ``checkpoints/`` while the run is going, and at the end the
 policy, the NECSA memory and ``summary.json`` (written last: it marks the run finished).
@@ -25,7 +25,6 @@ checkpoint directory. :func:`execute` does everything else:
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import logging
 import platform
@@ -323,7 +322,7 @@ class Run:
             return None
         state["checkpoint_step"] = step
         extra = dict(state, **self._elapsed())
-        extra["config"] = dataclasses.asdict(self.config)  # what --resume checks config.json against
+        extra["config"] = self.config.flat()  # what --resume checks config.json against
         extra["eval_rows"] = count_rows(self.run_dir / "eval.csv")
         extra["episode_rows"] = count_rows(self.run_dir / "episodes.csv")
         extra["learned"] = {"at": self._learned_at, "values": self._learned}  # so a resumed run averages the same
@@ -354,9 +353,8 @@ class Run:
             log.warning("%s has no checkpoint yet: starting it again from step 0", run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         if checkpoint is None:
-            record = dataclasses.asdict(config)
+            record = config.to_record()
             record["out"] = run_dir.name  # the directory's own name: no path of the machine that wrote it
-            record["necsa_core"] = None
             record.update(self.method.record())
             record["versions"] = _versions()
             atomic_write(run_dir / "config.json", json.dumps(record, indent=2))
@@ -372,7 +370,7 @@ class Run:
                 extra = json.loads(read_text(checkpoint / "state.json"))["run"]
             recorded = extra.pop("config", None)
             learned = extra.pop("learned", None)  # None in a checkpoint written before it was kept
-            check_resumable(dataclasses.asdict(config), recorded, int(extra["checkpoint_step"]), checkpoint)
+            check_resumable(config.flat(), recorded, int(extra["checkpoint_step"]), checkpoint)
             for name, key in (("eval.csv", "eval_rows"), ("episodes.csv", "episode_rows")):
                 check_rows(run_dir / name, int(extra[key]))  # before anything is loaded or said
             try:

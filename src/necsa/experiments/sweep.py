@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from necsa.experiments import registry
-from necsa.experiments.config import config_from_record
+from necsa.experiments.config import OWN, config_from_record
 from necsa.experiments.lock import RunBusy, run_lock
 from necsa.experiments.train import (
     BOOKKEEPING,
@@ -90,7 +90,20 @@ def parse_seeds(text: str | Iterable[int]) -> list[int]:
 
 
 def _field_types() -> dict[str, str]:
-    return {f.name: str(f.type) for f in dataclasses.fields(TrainConfig)}
+    """Every flat setting's annotation, as text: the run's own, then each owner's."""
+    out = {f.name: str(f.type) for f in dataclasses.fields(TrainConfig) if f.name in OWN}
+    for entry in (*registry.BACKBONES.values(), *registry.METHODS.values()):
+        for f in dataclasses.fields(registry.settings_class(entry)):
+            out.setdefault(f.name, str(f.type))
+    return out
+
+
+def _reads(method: str, algo: str | None) -> set[str]:
+    """The settings a run of ``method`` on ``algo`` (None: the method's own) takes: its own, its
+    method's and its backbone's."""
+    entry = registry.method(method)
+    backbone = registry.backbone(algo or entry.default_algo)
+    return set(OWN) | set(registry.setting_names(entry)) | set(registry.setting_names(backbone))
 
 
 def parse_setting(item: str) -> tuple[str, list[Any]]:
@@ -231,9 +244,6 @@ def check_setting_name(name: str, where: str, fixed: bool = False) -> None:
         raise ValueError(f"{where}: unknown setting {name!r}; known: {known}")
 
 
-_METHOD_SETTINGS = {k for m in registry.METHODS.values() for k in m.settings}  # settings some method owns
-
-
 def _fmt(v: Any) -> str:
     if isinstance(v, bool):
         return "on" if v else "off"
@@ -244,11 +254,10 @@ def _fmt(v: Any) -> str:
 
 def run_name(config: TrainConfig, named: Sequence[str]) -> str:
     """``ENV-[METHOD-]ALGO[-key=value ...]-SEED``, with the ``--set`` settings that apply to the run."""
-    parts = [config.env.replace("/", "_"), config.tag]
-    own = set(registry.method(config.method).settings)
+    parts, values = [config.env.replace("/", "_"), config.tag], config.flat()
     for k in named:
-        if k in own or k not in _METHOD_SETTINGS:
-            parts.append(f"{k}={_fmt(getattr(config, k))}")
+        if k in values:
+            parts.append(f"{k}={_fmt(values[k])}")
     parts.append(str(config.seed))
     return "-".join(parts)
 
@@ -267,7 +276,7 @@ def expand(
     ``algos``: the backbones (None: each method's own, ``registry``'s ``default_algo``);
     ``methods``: ``necsa``, ``emac``, ``none`` (the plain backbone)... ``grid`` maps settings to the
     values to cross (``--set``); ``fixed`` are settings for every run (``steps``, ``eval_every``...).
-    A method's own settings are crossed for its runs only (a baseline is shared by NECSA's settings).
+    A setting goes to the runs whose method or backbone reads it (a baseline is shared by NECSA's settings).
     Every config is validated here, so a bad value fails before any run starts.
     """
     check_reachable(out, "--out")
@@ -285,29 +294,27 @@ def expand(
         check_setting_name(k, f"--set {k}")
     for k in fixed:
         check_setting_name(k, f"setting {k}", fixed=True)
-    read = {k for m in methods for k in registry.method(m).settings}
-    for how, given in (("--set", grid), ("setting", fixed)):
-        unread = sorted(k for k in given if k in _METHOD_SETTINGS and k not in read)
-        if unread:  # it would be used by no run, silently
-            owners = {k: [m.name for m in registry.METHODS.values() if k in m.settings] for k in unread}
-            raise ValueError(
-                "; ".join(f"{how} {k}: no method of this sweep reads it (--method {' or '.join(owners[k])} does)"
-                          for k in unread) + f": add the method, or drop the setting (methods: {', '.join(methods)})"
-            )  # fmt: skip
     pairs = _method_backbones(methods, algos)
+    read = set().union(*(_reads(m, a) for m, a in pairs))
+    backbones = ", ".join(algos) if algos else "the methods' own"
+    for how, given in (("--set", grid), ("setting", fixed)):
+        unread = sorted(k for k in given if k not in read)
+        if unread:  # it would be used by no run, silently
+            raise ValueError(
+                "; ".join(f"{how} {k}: no run of this sweep reads it ({' or '.join(registry.readers(k))} does)"
+                          for k in unread) + ": add a method or backbone that reads it, or drop the setting "
+                f"(methods: {', '.join(methods)}; backbones: {backbones})"
+            )  # fmt: skip
     names = sorted(grid)
     configs: dict[str, TrainConfig] = {}
     for env in envs:
         for values in itertools.product(*(grid[k] for k in names)):
             for seed, (m, algo) in itertools.product(seeds, pairs):
-                own = set(registry.method(m).settings)
-                # a method's own settings (crossed or fixed) go to its runs only; the others to every run
-                settings = {k: v for k, v in fixed.items() if k in own or k not in _METHOD_SETTINGS}
+                reads = _reads(m, algo)  # a setting goes to the runs that read it (crossed or fixed)
+                settings = {k: v for k, v in fixed.items() if k in reads}
                 settings.update(env=env, algo=algo, seed=seed, method=m)
-                settings.update(
-                    {k: v for k, v in zip(names, values, strict=True) if k in own or k not in _METHOD_SETTINGS}
-                )
-                config = TrainConfig(**settings).resolved()
+                settings.update({k: v for k, v in zip(names, values, strict=True) if k in reads})
+                config = TrainConfig.make(**settings)
                 name = run_name(config, names)
                 config.out = str(Path(out) / name)
                 configs.setdefault(name, config)  # a baseline is shared by the methods' settings
@@ -376,7 +383,7 @@ def finished_as_asked(config: TrainConfig) -> bool:
 
 def _refuse_other_settings(config: TrainConfig, held: str, fix: str) -> None:
     """Raise, naming the settings that differ, if ``config``'s run directory holds a run of other settings."""
-    diff = settings_diff(load_config(config.run_dir), config.resolved())
+    diff = settings_diff(load_config(config.run_dir), config)
     if diff:
         raise ValueError(f"{config.run_dir} {held} with other settings ({', '.join(diff)} differ): {fix}")
 
@@ -425,7 +432,7 @@ def steps_done(config: TrainConfig) -> int:
 
 
 def _config_json(config: TrainConfig) -> str:
-    d = dataclasses.asdict(config)
+    d = config.flat()
     d["out"] = str(Path(config.out).resolve())
     return json.dumps(d)
 

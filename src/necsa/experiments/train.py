@@ -114,7 +114,6 @@ def train(config: TrainConfig) -> Path:
     The run directory's lock (:func:`~necsa.experiments.lock.run_lock`) is held throughout: a
     second process writing the same directory is refused, naming this one.
     """
-    config = config.resolved()
     _holds_same_run(config, warn=False)  # a foreign or finished directory is refused before the lock file goes in
     with run_lock(config.run_dir):
         return train_locked(config)
@@ -122,7 +121,6 @@ def train(config: TrainConfig) -> Path:
 
 def train_locked(config: TrainConfig) -> Path:
     """:func:`train` for a caller that holds the run directory's lock (a sweep's run)."""
-    config = config.resolved()
     if _holds_same_run(config):
         log.warning("%s holds this run, unfinished: continuing it", config.run_dir)
         return resume_locked(config.run_dir, **{k: getattr(config, k) for k in RESUME_OVERRIDES})
@@ -156,10 +154,8 @@ def _check_overrides(overrides: dict) -> None:
 def resume_locked(run_dir: str | os.PathLike, **overrides) -> Path:
     """:func:`resume` for a caller that holds the run directory's lock."""
     _check_overrides(overrides)
-    config = load_config(run_dir)
-    config.out = str(run_dir)
-    config = dataclasses.replace(config, **overrides)
-    config.validate()  # the overrides are checked as a new run's settings are (--threads 0 ...)
+    # the overrides are checked as a new run's settings are (--threads 0 ...)
+    config = dataclasses.replace(load_config(run_dir), out=str(run_dir), **overrides)
     if is_finished(run_dir):
         raise ValueError(f"{run_dir} is finished (summary.json exists): nothing to resume")
     remove_leftovers(run_dir)  # the lock is held: no writer of this directory is running

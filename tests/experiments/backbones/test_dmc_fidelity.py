@@ -68,26 +68,28 @@ def test_the_rule_is_saved_with_the_memory_and_checked(tmp_path):
 def test_dmc_presets_use_the_forks_rule_and_drqv2s_per_task_settings():
     for task in ("cartpole-balance", "hopper-stand", "walker-walk"):
         env = f"dm_control/{task}-v0"
-        config = TrainConfig(env=env, algo="drqv2").resolved()
+        config = TrainConfig.make(env=env, algo="drqv2")
         assert build_core(config, None).config.projection_rule == "uniform"
         assert (
-            build_core(TrainConfig(env=env, algo="drqv2", preset="paper").resolved(), None).config.projection_rule
+            build_core(TrainConfig.make(env=env, algo="drqv2", preset="paper"), None).config.projection_rule
             == "gaussian"
         )
-        assert config.schedule == "official" and config.exploration_steps == 200_000
-        assert (config.n_steps, config.batch_size) == ((1, 512) if task == "walker-walk" else (3, 256))
-        fork = TrainConfig(env=env, algo="drqv2", schedule="fork").resolved()
-        assert fork.exploration_steps == 1_000_000 and fork.n_steps == config.n_steps
-    assert TrainConfig(env="dm_control/reacher-easy-v0", algo="drqv2").resolved().exploration_steps == 1_000_000
-    assert TrainConfig(env="dm_control/cheetah-run-v0", algo="drqv2").resolved().exploration_steps == 1_000_000
-    given = TrainConfig(env="dm_control/walker-walk-v0", algo="drqv2", n_steps=3, batch_size=64).resolved()
-    assert (given.n_steps, given.batch_size) == (3, 64)  # the user's values win
-    auto = TrainConfig(env="dm_control/walker-walk-v0", algo="drqv2", projection_dim="auto", learning_starts=4000)
-    assert build_core(auto.resolved(), None).config.projection_rule == "gaussian"  # auto draws its own
+        b = config.backbone_settings
+        assert b.schedule == "official" and b.exploration_steps == 200_000
+        assert (b.n_steps, b.batch_size) == ((1, 512) if task == "walker-walk" else (3, 256))
+        fork = TrainConfig.make(env=env, algo="drqv2", schedule="fork").backbone_settings
+        assert fork.exploration_steps == 1_000_000 and fork.n_steps == b.n_steps
+    for task in ("reacher-easy", "cheetah-run"):
+        config = TrainConfig.make(env=f"dm_control/{task}-v0", algo="drqv2")
+        assert config.backbone_settings.exploration_steps == 1_000_000
+    given = TrainConfig.make(env="dm_control/walker-walk-v0", algo="drqv2", n_steps=3, batch_size=64).flat()
+    assert (given["n_steps"], given["batch_size"]) == (3, 64)  # the user's values win
+    auto = TrainConfig.make(env="dm_control/walker-walk-v0", algo="drqv2", projection_dim="auto", learning_starts=4000)
+    assert build_core(auto, None).config.projection_rule == "gaussian"  # auto draws its own
     with pytest.raises(ValueError, match="--schedule"):
-        TrainConfig(env="Hopper-v5", schedule="fork").resolved()
+        TrainConfig.make(env="Hopper-v5", schedule="fork")  # read by --algo drqv2 only
     with pytest.raises(ValueError, match="--schedule"):
-        TrainConfig(env="dm_control/walker-walk-v0", algo="drqv2", schedule="slow").resolved()
+        TrainConfig.make(env="dm_control/walker-walk-v0", algo="drqv2", schedule="slow")
 
 
 def test_sweep_dry_run_catches_misspelled_pixel_task_ids(capsys):
@@ -139,10 +141,10 @@ def test_drqv2_abstracts_act_time_features(tmp_path, monkeypatch):
     original = Necsa.process
     monkeypatch.setattr(Necsa, "process", lambda self, x, r, values=None: processed.append(np.array(x)) or
                         original(self, x, r, values))  # fmt: skip
-    config = TrainConfig(env="dm_control/cartpole-balance-v0", algo="drqv2", steps=2000, learning_starts=1000,
+    config = TrainConfig.make(env="dm_control/cartpole-balance-v0", algo="drqv2", steps=2000, learning_starts=1000,
                          batch_size=4, eval_every=2000, eval_episodes=1, quiet=True, device="cpu",
                          out=str(tmp_path / "run"))  # fmt: skip
     run = train(config)
     assert len(processed) == 2 and all(len(x) == 500 for x in processed)
     assert np.array_equal(np.concatenate(processed), np.stack(acted))
-    assert json.loads((run / "config.json").read_text())["schedule"] == "official"
+    assert json.loads((run / "config.json").read_text())["settings"]["drqv2"]["schedule"] == "official"

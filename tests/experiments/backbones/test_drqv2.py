@@ -62,7 +62,7 @@ def test_necsa_drqv2_run_revises_the_buffer_as_a_replayed_core(tmp_path, monkeyp
     core gives when the same features and raw rewards are replayed through it (from the third episode
     on, patterns differ in score and the revision is not zero)."""
     seen = keep_backbone(monkeypatch)
-    config = TrainConfig(**SMALL, steps=3000, learning_starts=3000, out=str(tmp_path / "necsa"))
+    config = TrainConfig.make(**SMALL, steps=3000, learning_starts=3000, out=str(tmp_path / "necsa"))
     run = train(config)
     for name in ("config.json", "eval.csv", "episodes.csv", "summary.json", "policy.pt", "necsa_memory.npz"):
         assert (run / name).exists(), name
@@ -74,7 +74,7 @@ def test_necsa_drqv2_run_revises_the_buffer_as_a_replayed_core(tmp_path, monkeyp
 
     backbone = seen["backbone"]
     buf = backbone.buffer
-    ref = build_core(config.resolved(), None)
+    ref = build_core(config, None)
     revised_any = False
     for ep in range(3):
         slots = np.flatnonzero((buf.episode[: buf.size] == ep) & buf.has_next[: buf.size])
@@ -92,7 +92,7 @@ def test_baseline_drqv2_run_learns_and_revises_nothing(tmp_path, monkeypatch):
     updates = []
     update = DrQv2Backbone.update
     monkeypatch.setattr(DrQv2Backbone, "update", lambda self: updates.append(self.step) or update(self))
-    run = train(TrainConfig(**SMALL, steps=1200, learning_starts=1000, method="none", out=str(tmp_path / "plain")))
+    run = train(TrainConfig.make(**SMALL, steps=1200, learning_starts=1000, method="none", out=str(tmp_path / "plain")))
     # the authors' rate: update_every_steps 2 agent steps = one update per 4 frames after the seed frames
     assert updates == list(range(1000, 1200, 4))
     (row,) = read_csv(run / "episodes.csv")
@@ -108,7 +108,7 @@ def test_drqv2_resume_after_sigkill_is_identical(tmp_path):
     from tests.experiments.test_train import kill_after_first_checkpoint, same_policy
 
     settings = dict(SMALL, steps=1400, learning_starts=1000, checkpoint_every=1100)
-    whole = train(TrainConfig(**settings, out=str(tmp_path / "whole")))
+    whole = train(TrainConfig.make(**settings, out=str(tmp_path / "whole")))
     killed = tmp_path / "killed"
     argv = ["train", "--out", str(killed), "--quiet"] + [
         f"--{k.replace('_', '-')}={v}" for k, v in settings.items() if k != "quiet"

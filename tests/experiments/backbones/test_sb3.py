@@ -72,6 +72,7 @@ def test_a_methods_own_buffer_that_does_not_do_the_asked_n_step_returns_is_refus
 
     from necsa.experiments.backbones.sb3 import _build_model
     from necsa.experiments.config import TrainConfig
+    from necsa.experiments.envs import make_env
     from necsa.experiments.methods.base import Method
 
     class OwnBuffer(Method):
@@ -80,11 +81,13 @@ def test_a_methods_own_buffer_that_does_not_do_the_asked_n_step_returns_is_refus
         def sb3_buffer(self):
             return ReplayBuffer, {}
 
-    config = TrainConfig(env="Pendulum-v1", method="none", algo="td3", n_steps=3, buffer_size=1000).resolved()
+    with pytest.raises(ValueError, match="--n-steps is read by --algo dqn, --algo rainbow, --algo drqv2, not by"):
+        TrainConfig.make(env="Pendulum-v1", method="none", algo="td3", n_steps=3)  # TD3 has no n-step returns
+    config = TrainConfig.make(env="ALE/Pong-v5", method="none", algo="dqn", n_steps=3, buffer_size=1000)
     with pytest.raises(ValueError, match=r"--n-steps 3: .* replay buffer \(ReplayBuffer\) computes 1-step"):
-        _build_model(config, gym.make("Pendulum-v1"), OwnBuffer(config), tmp_path)
-    config.n_steps = 1
-    assert _build_model(config, gym.make("Pendulum-v1"), OwnBuffer(config), tmp_path).replay_buffer.n_envs == 1
+        _build_model(config, make_env("ALE/Pong-v5"), OwnBuffer(config), tmp_path)
+    config.backbone_settings.n_steps = 1
+    assert _build_model(config, make_env("ALE/Pong-v5"), OwnBuffer(config), tmp_path).replay_buffer.n_envs == 1
 
 
 def test_dqn_acts_on_the_methods_values_and_is_sb3s_without_a_hook():
@@ -122,3 +125,4 @@ def test_dqn_acts_on_the_methods_values_and_is_sb3s_without_a_hook():
     assert (acts_0 == 0).all() and not (acts == 0).all()
     assert seen[0][1] == 4 and len(seen) > 100  # greedy steps of training too; the extractor's output (obs)
     assert steered.q_net_target.act_hook is None
+

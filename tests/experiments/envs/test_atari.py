@@ -17,7 +17,7 @@ from necsa.cli import main  # noqa: E402
 from necsa.experiments.envs.atari import make_atari_env  # noqa: E402
 from necsa.experiments.report import write_report  # noqa: E402
 from necsa.experiments.train import TrainConfig, build_core, train  # noqa: E402
-from tests.experiments.test_train import kill_after_first_checkpoint, read_csv, same_policy, tb_scalars  # noqa: E402
+from tests.experiments.test_train import kill_after_first_checkpoint, read_csv, recorded, same_policy, tb_scalars  # noqa: E402
 
 GAME = "ALE/SpaceInvaders-v5"  # random play ends a game in a few hundred steps, without FIRE
 SMALL = dict(
@@ -73,7 +73,7 @@ def test_dqn_buffer_revises_lives_as_the_core_says():
 
     from necsa.adapters.sb3 import NecsaNStepReplayBuffer
 
-    cfg = TrainConfig(**SMALL).resolved()
+    cfg = TrainConfig.make(**SMALL)
     env = make_atari_env(GAME, training=True)
     core, ref = build_core(cfg, env), build_core(cfg, env)
     model = DQN(
@@ -105,7 +105,7 @@ def test_dqn_buffer_revises_lives_as_the_core_says():
 
 
 def test_necsa_dqn_run_and_resume_after_sigkill(tmp_path):
-    whole = train(TrainConfig(**SMALL, out=str(tmp_path / "whole")))
+    whole = train(TrainConfig.make(**SMALL, out=str(tmp_path / "whole")))
     eps = read_csv(whole / "episodes.csv")
     patterns = [int(r["patterns"]) for r in eps]
     assert len(eps) >= 3 and patterns[-1] > 0 and patterns == sorted(patterns)  # memory grows
@@ -115,8 +115,9 @@ def test_necsa_dqn_run_and_resume_after_sigkill(tmp_path):
     evals = read_csv(whole / "eval.csv")
     assert [int(r["step"]) for r in evals] == [1000, 2000]
     assert all(float(r["mean"]) == int(float(r["mean"])) >= 0 for r in evals)  # raw game scores
-    cfg = json.loads((whole / "config.json").read_text())
-    assert (cfg["mode"], cfg["n_steps"], cfg["target_update"], cfg["learning_rate"]) == ("hidden", 3, 500, 1e-4)
+    cfg = json.loads((whole / "config.json").read_text())["settings"]
+    assert cfg["necsa"]["mode"] == "hidden"
+    assert (cfg["dqn"]["n_steps"], cfg["dqn"]["target_update"], cfg["dqn"]["learning_rate"]) == (3, 500, 1e-4)
     core = Necsa.load(whole / "necsa_memory.npz")
     assert core.dim == 64 and core.config.projection_dim == 24
     report = write_report(tmp_path, tmp_path / "report", reps=100)  # Atari runs read like MuJoCo runs
@@ -161,7 +162,7 @@ def test_necsa_rainbow_run_and_resume_after_sigkill(tmp_path):
     core = Necsa.load(killed / "necsa_memory.npz")
     assert core.memory.n_episodes == len(eps)  # each finished life in the memory once, none twice
     assert json.loads((killed / "summary.json").read_text())["resumed_at"] == [1000]
-    cfg = json.loads((killed / "config.json").read_text())
+    cfg = recorded(killed)
     assert (cfg["algo"], cfg["learning_rate"], cfg["n_steps"], cfg["train_freq"]) == ("rainbow", 6.25e-5, 3, 10)
     # Tianshou's loss, written as a run that went through writes it (the running average is checkpointed):
     # the first update's at 1600, then the average over the updates up to 2000

@@ -17,7 +17,7 @@ from necsa.experiments.config import TrainConfig
 from necsa.experiments.methods.emac import memory_returns
 from necsa.experiments.methods.necsa_critic import PatternCriticHooks, PatternReturns, pattern_buffer_class
 from necsa.experiments.train import train
-from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, same_policy, tb_scalars
+from tests.experiments.test_train import SMALL, kill_after_first_checkpoint, recorded, same_policy, tb_scalars
 
 CRITIC_SMALL = dict(SMALL, method="necsa-critic", bounds=5.0, steps=2000, learning_starts=300, checkpoint_every=500)
 
@@ -155,8 +155,8 @@ def test_alpha_zero_trains_as_the_backbone_step_for_step(algo):
 
 # ----------------------------------------------------------------------------------------- runs
 def test_run_learns_with_the_memory_term_and_resumes_identically(tmp_path):
-    whole = train(TrainConfig(**CRITIC_SMALL, out=str(tmp_path / "whole")))
-    cfg = json.loads((whole / "config.json").read_text())
+    whole = train(TrainConfig.make(**CRITIC_SMALL, out=str(tmp_path / "whole")))
+    cfg = recorded(whole)
     got = (cfg["method"], cfg["algo"], cfg["critic_alpha"], cfg["learning_rate"])
     assert got == ("necsa-critic", "ddpg", 0.1, 1e-3)  # EMAC's settings for the task (no preset: alpha 0.1)
     assert cfg["necsa_core"]["order"] == cfg["order"] == 3  # the key's settings are recorded
@@ -179,10 +179,15 @@ def test_run_learns_with_the_memory_term_and_resumes_identically(tmp_path):
 
 
 def test_settings_follow_emac_on_ddpg_and_td3_on_td3():
-    ddpg = TrainConfig(env="Walker2d-v5", method="necsa-critic").resolved()
-    assert (ddpg.algo, ddpg.critic_alpha, ddpg.learning_rate, ddpg.learning_starts) == ("ddpg", 0.1, 1e-3, 3000)
-    td3 = TrainConfig(env="Hopper-v5", method="necsa-critic", algo="td3").resolved()
-    assert (td3.critic_alpha, td3.learning_rate, td3.learning_starts) == (0.05, 3e-4, 10_000)
+    ddpg = TrainConfig.make(env="Walker2d-v5", method="necsa-critic").flat()
+    assert (ddpg["algo"], ddpg["critic_alpha"], ddpg["learning_rate"], ddpg["learning_starts"]) == (
+        "ddpg",
+        0.1,
+        1e-3,
+        3000,
+    )
+    td3 = TrainConfig.make(env="Hopper-v5", method="necsa-critic", algo="td3").flat()
+    assert (td3["critic_alpha"], td3["learning_rate"], td3["learning_starts"]) == (0.05, 3e-4, 10_000)
 
 
 @pytest.mark.parametrize(

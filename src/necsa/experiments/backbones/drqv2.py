@@ -283,10 +283,12 @@ class DrQv2Backbone:
         self.critic = Critic(self.encoder.repr_dim, action_dim).to(self.device)
         self.critic_target = Critic(self.encoder.repr_dim, action_dim).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
-        lr = config.learning_rate
+        lr = config.backbone_settings.learning_rate
         self.opts = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=lr)
                      for name in ("encoder", "actor", "critic")}  # fmt: skip
-        self.buffer = FrameReplayBuffer(config.buffer_size, (shape[0] // FRAMES, *shape[1:]), action_dim)
+        self.buffer = FrameReplayBuffer(
+            config.backbone_settings.buffer_size, (shape[0] // FRAMES, *shape[1:]), action_dim
+        )
         self.step = 0
         self.obs: np.ndarray | None = None
         self.episode_return, self.episode_length = 0.0, 0
@@ -295,7 +297,7 @@ class DrQv2Backbone:
 
     # ------------------------------------------------------------------ acting and learning
     def std(self) -> float:
-        frac = min(1.0, self.step / max(1, self.config.exploration_steps))
+        frac = min(1.0, self.step / max(1, self.config.backbone_settings.exploration_steps))
         return STD_START + frac * (STD_END - STD_START)
 
     def _tensor(self, stacks: np.ndarray) -> torch.Tensor:
@@ -311,13 +313,13 @@ class DrQv2Backbone:
             action = dist.mean
         else:
             action = dist.sample()
-            if self.step < self.config.learning_starts:
+            if self.step < self.config.backbone_settings.learning_starts:
                 action.uniform_(-1.0, 1.0)
         return action.cpu().numpy()[0]
 
     def update(self) -> dict[str, float]:
         """One update of the critic (and encoder), the actor and the target critic; its diagnostics."""
-        c = self.config
+        c = self.config.backbone_settings
         obs, action, reward, discount, next_obs = self.buffer.sample(c.batch_size, c.n_steps, c.gamma, self.rng)
         obs, next_obs = random_shift(self._tensor(obs)), random_shift(self._tensor(next_obs))
         action = torch.as_tensor(action, device=self.device)
@@ -377,13 +379,13 @@ class DrQv2Backbone:
         self.episode_return, self.episode_length = 0.0, 0
 
     def train(self, run: Run) -> None:
-        c = self.config
+        c, b = self.config, self.config.backbone_settings
         if self.obs is None:
             self.obs, _ = self.env.reset(seed=c.seed)
             self.buffer.start(self.obs)
         while self.step < c.steps:
             action = self.act(self.obs, explore=True)
-            if self.step >= c.learning_starts and self.step % c.train_freq == 0:
+            if self.step >= b.learning_starts and self.step % b.train_freq == 0:
                 run.learned(self.update(), self.step)
             self.obs, reward, terminated, truncated, _ = self.env.step(action)
             self.buffer.add(action, reward, terminated, self.obs)

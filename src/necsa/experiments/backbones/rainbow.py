@@ -17,14 +17,16 @@ not run into the new game. The CSV logs are cut back to the checkpoint, as for t
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import global_rng_state, load_npz, load_torch, set_global_rng_state
 from necsa.experiments.envs import AtariGames, make_env
+from necsa.experiments.settings import ReplaySettings
 from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
@@ -32,10 +34,32 @@ if TYPE_CHECKING:
     from necsa.experiments.methods.base import Method
     from necsa.experiments.run import Run
 
-__all__ = ["RainbowBackbone"]
+__all__ = ["RainbowBackbone", "RainbowSettings"]
 
 NUM_ATOMS, V_MIN, V_MAX, NOISY_STD = 51, -10.0, 10.0, 0.1
 PER_ALPHA, PER_BETA = 0.5, 0.4
+
+
+@dataclass
+class RainbowSettings(ReplaySettings):
+    """Tianshou's Rainbow on Atari frames: the authors' lr 6.25e-5 and one update per 10 env steps
+    (their 10 envs, 0.1 update per step), n-step 3, target update 500, batch 32, buffer 100k."""
+
+    n_steps: int | None = None
+    """n-step returns (DQN, Rainbow, DrQ-v2: 3; DrQ-v2 walker tasks 1)"""
+    target_update: int | None = None
+    """DQN, Rainbow: env steps between target network updates (500)"""
+    exploration_steps: int | None = None
+    """DQN, Rainbow: epsilon 1 -> 0.05 over these steps (min(1M, steps/10)); DrQ-v2: std 1 -> 0.1 (frames)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        return dict(learning_rate=6.25e-5, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=10,
+                    n_steps=3, target_update=500, exploration_steps=min(1_000_000, max(1, steps // 10)))  # fmt: skip
+
+    def check(self, config: TrainConfig) -> None:
+        super().check(config)
+        if config.device == "cuda":
+            raise ValueError("--device cuda is not supported with rainbow (its runs use the CPU): use --device cpu")
 
 
 def _build(config: TrainConfig, method: Method):
@@ -47,6 +71,7 @@ def _build(config: TrainConfig, method: Method):
     from tianshou.env import DummyVectorEnv
     from tianshou.env.atari.atari_network import RainbowNet
 
+    s = config.backbone_settings
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)  # noqa: NPY002 (Tianshou samples priorities with the global RNG)
     train_envs = DummyVectorEnv([lambda: make_env(config.env, training=True)])
@@ -65,12 +90,12 @@ def _build(config: TrainConfig, method: Method):
     )
     algorithm = RainbowDQN(
         policy=policy,
-        optim=AdamOptimizerFactory(lr=config.learning_rate),
-        gamma=config.gamma,
-        n_step_return_horizon=config.n_steps,
-        target_update_freq=config.target_update,
+        optim=AdamOptimizerFactory(lr=s.learning_rate),
+        gamma=s.gamma,
+        n_step_return_horizon=s.n_steps,
+        target_update_freq=s.target_update,
     )
-    buffer = method.tianshou_buffer(config.buffer_size, net.net, (4, 84, 84), alpha=PER_ALPHA, beta=PER_BETA,
+    buffer = method.tianshou_buffer(s.buffer_size, net.net, (4, 84, 84), alpha=PER_ALPHA, beta=PER_BETA,
                                     ignore_obs_next=True)  # fmt: skip
     train_collector = Collector(algorithm, train_envs, buffer, exploration_noise=True)
     test_collector = Collector(algorithm, test_envs, exploration_noise=True)
@@ -118,18 +143,18 @@ class RainbowBackbone:
         from tianshou.utils.torch_utils import policy_within_training_step
 
         config, method, algorithm, buffer = self.config, self.method, self.algorithm, self.buffer
-        policy = algorithm.policy
+        s, policy = config.backbone_settings, algorithm.policy
         self.train_collector.reset()
         while self.step < config.steps:
             step = self.step
-            n = min(config.train_freq, config.steps - step)
-            frac = min(1.0, step / max(1, config.exploration_steps))
+            n = min(s.train_freq, config.steps - step)
+            frac = min(1.0, step / max(1, s.exploration_steps))
             policy.set_eps_training(1.0 - frac * (1.0 - 0.05))
             buffer.set_beta(PER_BETA + (1.0 - PER_BETA) * step / config.steps)
             with policy_within_training_step(policy):
-                stats = self.train_collector.collect(n_step=n, random=step < config.learning_starts)
-                if step + n > config.learning_starts:
-                    learned = algorithm.update(buffer=buffer, sample_size=config.batch_size)
+                stats = self.train_collector.collect(n_step=n, random=step < s.learning_starts)
+                if step + n > s.learning_starts:
+                    learned = algorithm.update(buffer=buffer, sample_size=s.batch_size)
                     run.learned({"loss": learned.loss}, step + n)
             self.step = step = step + n
             if method.logs_episodes:

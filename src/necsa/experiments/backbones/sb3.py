@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -34,17 +35,15 @@ from necsa.adapters.record import EpisodeRecord
 from necsa.experiments.checkpoint import (
     CHECKPOINT_VERSION,
     bitgen_state,
-    check_env_savable,
-    env_state,
     global_rng_state,
     load_npz,
     load_torch,
-    set_env_state,
     set_global_rng_state,
     set_torch_rng_state,
     torch_rng_state,
 )
 from necsa.experiments.envs import family
+from necsa.experiments.settings import ReplaySettings
 from necsa.io import atomic_write, read_text, synced_write
 
 if TYPE_CHECKING:
@@ -52,7 +51,54 @@ if TYPE_CHECKING:
     from necsa.experiments.methods.base import Method
     from necsa.experiments.run import Run
 
-__all__ = ["SB3Backbone"]
+__all__ = ["ActorCriticSettings", "DQNSettings", "SB3Backbone"]
+
+
+@dataclass
+class ActorCriticSettings(ReplaySettings):
+    """SB3's TD3 and DDPG on state vectors: the authors' TD3 settings for MuJoCo (SPEC section 8),
+    DDPG with the same."""
+
+    gradient_steps: int | None = None
+    """gradient steps per update (1; GEM 200 every 100 env steps)"""
+    tau: float | None = None
+    """target networks' update rate (0.005; DrQ-v2 0.01)"""
+    hidden_sizes: tuple[int, ...] | None = None
+    """MLP layer sizes (default 256 256; GEM 400 300)"""
+    exploration_noise: float = 0.1
+    """TD3/DDPG: std of the Gaussian action noise, in units of the action range (0.1)"""
+    timeout_terminal: bool = False
+    """treat a time-limit step as terminal, as the EMAC authors' buffer (default: SB3's bootstrapping there)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        return dict(learning_rate=3e-4, batch_size=256, buffer_size=1_000_000, learning_starts=10_000, train_freq=1,
+                    gradient_steps=1, hidden_sizes=(256, 256), tau=0.005)  # fmt: skip
+
+    def check(self, config: TrainConfig) -> None:
+        super().check(config)
+        if self.exploration_noise < 0:
+            raise ValueError(f"--exploration-noise must be >= 0, got {self.exploration_noise}")
+
+
+@dataclass
+class DQNSettings(ReplaySettings):
+    """SB3's DQN on Atari frames: the authors' Atari settings (lr 1e-4, n-step 3, target update 500,
+    batch 32, buffer 100k) with one update every 4 env steps (Nature DQN)."""
+
+    gradient_steps: int | None = None
+    """gradient steps per update (1)"""
+    n_steps: int | None = None
+    """n-step returns (DQN, Rainbow, DrQ-v2: 3; DrQ-v2 walker tasks 1)"""
+    target_update: int | None = None
+    """DQN, Rainbow: env steps between target network updates (500)"""
+    exploration_steps: int | None = None
+    """DQN, Rainbow: epsilon 1 -> 0.05 over these steps (min(1M, steps/10)); DrQ-v2: std 1 -> 0.1 (frames)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        return dict(learning_rate=1e-4, batch_size=32, buffer_size=100_000, learning_starts=5_000, train_freq=4,
+                    gradient_steps=1, n_steps=3, target_update=500,
+                    exploration_steps=min(1_000_000, max(1, steps // 10)))  # fmt: skip
+
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
@@ -62,21 +108,24 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
     learner or hooks; then the checks of what was built, and the method attached."""
     from necsa.experiments.methods.base import Method
 
+    s = config.backbone_settings
     kwargs = dict(
-        learning_rate=config.learning_rate,
-        buffer_size=config.buffer_size,
-        learning_starts=config.learning_starts,
-        batch_size=config.batch_size,
-        gamma=config.gamma,
-        train_freq=config.train_freq,
-        gradient_steps=config.gradient_steps,
+        learning_rate=s.learning_rate,
+        buffer_size=s.buffer_size,
+        learning_starts=s.learning_starts,
+        batch_size=s.batch_size,
+        gamma=s.gamma,
+        train_freq=s.train_freq,
+        gradient_steps=s.gradient_steps,
         tensorboard_log=str(run_dir / "tb"),
         seed=config.seed,
         device="cpu" if config.device == "auto" and not _cuda() else config.device,
         verbose=0,
     )
     buffer_class, buffer_kwargs = method.sb3_buffer()
-    if config.timeout_terminal:  # the EMAC authors' buffer: a time-limit step is terminal (no bootstrap there)
+    if getattr(
+        s, "timeout_terminal", False
+    ):  # the EMAC authors' buffer: a time-limit step is terminal (no bootstrap there)
         buffer_kwargs = dict(buffer_kwargs, handle_timeout_termination=False)
     if buffer_class is not None:
         kwargs["replay_buffer_class"] = buffer_class
@@ -87,7 +136,7 @@ def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
         if config.algo != "dqn":
             raise ValueError(f"--method {config.method} sets the values a DQN agent acts on: it runs on --algo dqn")
         model.policy.q_net.act_hook = method.act_values  # the online network only: targets never act
-    want = config.n_steps or 1
+    want = getattr(s, "n_steps", None) or 1
     have = int(getattr(model.replay_buffer, "n_steps", 1))  # what the buffer declares it computes
     if want != have:  # a method's own buffer that does not do n-step returns would train on 1-step ones
         name = type(model.replay_buffer).__name__
@@ -104,19 +153,20 @@ def _build_dqn(config: TrainConfig, env, method: Method, kwargs: dict[str, Any])
 
     from necsa.experiments.backbones.learners import acting_policy
 
+    s = config.backbone_settings
     if "replay_buffer_class" not in kwargs:
-        kwargs["n_steps"] = config.n_steps  # SB3's own buffer: its n-step returns (a method's does its own)
-    return DQN(acting_policy(CnnPolicy), env, target_update_interval=config.target_update,
-               exploration_fraction=config.exploration_steps / config.steps, exploration_initial_eps=1.0,
+        kwargs["n_steps"] = s.n_steps  # SB3's own buffer: its n-step returns (a method's does its own)
+    return DQN(acting_policy(CnnPolicy), env, target_update_interval=s.target_update,
+               exploration_fraction=s.exploration_steps / config.steps, exploration_initial_eps=1.0,
                exploration_final_eps=0.05, **kwargs)  # fmt: skip
 
 
 def _actor_critic_kwargs(config: TrainConfig, env, kwargs: dict[str, Any]) -> dict[str, Any]:
     from stable_baselines3.common.noise import NormalActionNoise
 
-    n_act = int(np.prod(env.action_space.shape))
-    return dict(kwargs, tau=config.tau, policy_kwargs=dict(net_arch=list(config.hidden_sizes)),
-                action_noise=NormalActionNoise(np.zeros(n_act), config.exploration_noise * np.ones(n_act)))  # fmt: skip
+    s, n_act = config.backbone_settings, int(np.prod(env.action_space.shape))
+    return dict(kwargs, tau=s.tau, policy_kwargs=dict(net_arch=list(s.hidden_sizes)),
+                action_noise=NormalActionNoise(np.zeros(n_act), s.exploration_noise * np.ones(n_act)))  # fmt: skip
 
 
 _TD3 = dict(policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5)  # the authors' TD3 (SPEC 8)
@@ -238,7 +288,7 @@ class SB3Backbone:
         self.env = self.family.monitored(config.env, training=True)
         self.eval_env = self.family.monitored(config.env, training=False)
         if config.checkpoint_every:
-            check_env_savable(self.env)
+            self.family.check_savable(self.env)
         self.model = _build_model(config, self.env, method, run_dir)
         self.eval_env.reset(seed=config.seed + 10_000)
         self._resumed = False
@@ -318,8 +368,8 @@ class SB3Backbone:
         synced_write(directory / "model.pt", lambda f: torch.save(blob, f))
         buf = model.replay_buffer
         arrays = _buffer_arrays(buf)
-        env_json, env_arrays = env_state(self.env)
-        eval_json, eval_arrays = env_state(self.eval_env)
+        env_json, env_arrays = self.family.state(self.env)
+        eval_json, eval_arrays = self.family.state(self.eval_env)
         arrays.update({f"env/{k}": v for k, v in env_arrays.items()})
         arrays.update({f"eval_env/{k}": v for k, v in eval_arrays.items()})
         arrays["last_obs"] = np.asarray(model._last_obs)
@@ -372,8 +422,8 @@ class SB3Backbone:
         for k, v in state.get("algo", {}).items():
             setattr(model, k, v)
         self.env.reset()
-        set_env_state(self.env, state["env"], env_arrays)
-        set_env_state(self.eval_env, state["eval_env"], eval_arrays)
+        self.family.set_state(self.env, state["env"], env_arrays)
+        self.family.set_state(self.eval_env, state["eval_env"], eval_arrays)
         set_global_rng_state(state["rng"])
         model.action_space.np_random.bit_generator.state = state["action_space_rng"]
         set_torch_rng_state(blob, self.model.device)

@@ -4,14 +4,18 @@
 - :class:`AtariGames`: ALE games preprocessed (``atari.py``), pixels;
 - :class:`DMControlTasks`: DMControl from pixels (``dmc.py``).
 
-:func:`family` gives the family of an env id; nothing outside this package tests an id's prefix.
+:func:`family` gives the family of an env id; nothing outside this package tests an id's prefix. A
+family also snapshots its envs for checkpoints (:meth:`EnvFamily.state`: the wrappers' state, and
+the base env's own: MuJoCo physics, the ALE's emulator, a classic-control ``state``).
 """
 
 from __future__ import annotations
 
 from typing import Any, ClassVar
 
-from necsa.experiments.envs.atari import is_atari, make_atari_env
+import numpy as np
+
+from necsa.experiments.envs.atari import ale_state, is_atari, make_atari_env, set_ale_state
 
 __all__ = ["FAMILIES", "AtariGames", "DMControlTasks", "EnvFamily", "GymnasiumTasks", "check_env_id",
            "check_vector_spaces", "family", "is_atari", "is_dmc", "make_env"]  # fmt: skip
@@ -56,6 +60,74 @@ class EnvFamily:
         random-action episodes give it."""
         return None
 
+    # ------------------------------------------------------------------ env state, for checkpoints
+    def state(self, env: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """A snapshot of one of the family's Gymnasium envs, as JSON-able values and arrays (no pickle):
+        the base env's RNG and its state (:meth:`base_state`), and the wrappers that keep state between
+        steps: time limit, Monitor, episodic life, frame stack."""
+        from necsa.experiments.checkpoint import bitgen_state
+
+        layers = _layers(env)
+        base = layers[-1]
+        out: dict[str, Any] = {"np_random": bitgen_state(base.np_random)}
+        arrays = self.base_state(base)
+        for layer in layers[:-1]:
+            name = type(layer).__name__
+            if hasattr(layer, "_elapsed_steps"):
+                out["elapsed_steps"] = layer._elapsed_steps
+            if name == "Monitor":
+                out["monitor"] = {"rewards": list(map(float, layer.rewards)), "total_steps": layer.total_steps}
+            if name == "EpisodicLifeEnv":
+                out["episodic_life"] = {"lives": int(layer.lives), "was_real_done": bool(layer.was_real_done)}
+            if name == "FrameStackObservation":
+                arrays["frame_stack"] = np.stack(list(layer.obs_queue))
+        return out, arrays
+
+    def set_state(self, env: Any, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state` into an env of the task that has been reset once (so its wrappers allow steps)."""
+        from collections import deque
+
+        layers = _layers(env)
+        base = layers[-1]
+        base.np_random.bit_generator.state = state["np_random"]
+        self.set_base_state(base, arrays)
+        for layer in layers[:-1]:
+            name = type(layer).__name__
+            if hasattr(layer, "_elapsed_steps") and "elapsed_steps" in state:
+                layer._elapsed_steps = state["elapsed_steps"]
+            if name == "Monitor" and "monitor" in state:
+                layer.rewards = list(state["monitor"]["rewards"])
+                layer.total_steps = state["monitor"]["total_steps"]
+                layer.needs_reset = False
+            if name == "EpisodicLifeEnv" and "episodic_life" in state:
+                layer.lives = state["episodic_life"]["lives"]
+                layer.was_real_done = state["episodic_life"]["was_real_done"]
+            if name == "FrameStackObservation" and "frame_stack" in arrays:
+                layer.obs_queue = deque(list(arrays["frame_stack"]), maxlen=layer.stack_size)
+
+    def check_savable(self, env: Any) -> None:
+        """Raise a ValueError naming the fix when this env's state cannot go into a checkpoint."""
+
+    def base_state(self, base: Any) -> dict[str, np.ndarray]:
+        """The unwrapped env's own state, as arrays."""
+        raise NotImplementedError
+
+    def set_base_state(self, base: Any, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`base_state`."""
+        raise NotImplementedError
+
+
+def _layers(env: Any) -> list:
+    """The wrapper chain of a Gymnasium env, outermost first, the base env last."""
+    out = [env]
+    while hasattr(out[-1], "env"):
+        out.append(out[-1].env)
+    return out
+
+
+def _is_mujoco(base: Any) -> bool:
+    return hasattr(base, "model") and hasattr(base, "data") and type(base.data).__module__.startswith("mujoco")
+
 
 class GymnasiumTasks(EnvFamily):
     """MuJoCo and any other registered Gymnasium env, as it is."""
@@ -70,6 +142,34 @@ class GymnasiumTasks(EnvFamily):
             return gym.make(env_id)
         except gym.error.Error as e:
             raise ValueError(f"unknown env {env_id!r} ({e}); MuJoCo tasks are named like Hopper-v5") from None
+
+    def check_savable(self, env: Any) -> None:
+        base = _layers(env)[-1]
+        classic = type(base).__module__.startswith("gymnasium.envs.classic_control")  # its state is set at reset
+        if not (_is_mujoco(base) or classic or isinstance(getattr(base, "state", None), np.ndarray)):
+            raise ValueError(
+                f"checkpoints need an env whose state can be saved (MuJoCo, Atari or classic control), "
+                f"not {type(base).__name__}: pass --checkpoint-every 0"
+            )
+
+    def base_state(self, base: Any) -> dict[str, np.ndarray]:
+        """MuJoCo physics through ``mj_getState``; a classic-control env's ``state``."""
+        if not _is_mujoco(base):
+            return {"state": np.asarray(base.state, dtype=np.float64)}
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        s = np.empty(mujoco.mj_stateSize(base.model, spec))
+        mujoco.mj_getState(base.model, base.data, s, spec)
+        return {"mujoco": s}
+
+    def set_base_state(self, base: Any, arrays: dict[str, np.ndarray]) -> None:
+        if "mujoco" in arrays:
+            import mujoco
+
+            mujoco.mj_setState(base.model, base.data, arrays["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        else:
+            base.state = arrays["state"].astype(base.state.dtype)
 
 
 class AtariGames(EnvFamily):
@@ -105,6 +205,12 @@ class AtariGames(EnvFamily):
         from necsa.experiments.envs.atari import ATARI_RANDOM
 
         return ATARI_RANDOM.get(env_id.split("/")[-1].split("-")[0], 0.0)
+
+    def base_state(self, base: Any) -> dict[str, np.ndarray]:
+        return {"ale": ale_state(base)}
+
+    def set_base_state(self, base: Any, arrays: dict[str, np.ndarray]) -> None:
+        set_ale_state(base, arrays["ale"])
 
 
 class DMControlTasks(EnvFamily):

@@ -13,7 +13,7 @@ both envs.
 
 from __future__ import annotations
 
-__all__ = ["ATARI_GAMES", "ATARI_RANDOM", "is_atari", "make_atari_env"]
+__all__ = ["ATARI_GAMES", "ATARI_RANDOM", "ale_state", "is_atari", "make_atari_env", "set_ale_state"]
 
 # the paper's six games (SPEC section 9)
 ATARI_GAMES = ("Alien", "Breakout", "Enduro", "MsPacman", "Qbert", "SpaceInvaders")
@@ -48,3 +48,17 @@ def make_atari_env(env_id: str, training: bool):
     )
     env = gym.wrappers.ReshapeObservation(env, (84, 84))
     return gym.wrappers.FrameStackObservation(env, 4)
+
+
+def ale_state(base):
+    """The emulator's state and RNG of an unwrapped ALE env (``cloneState``), as bytes in an array."""
+    import numpy as np
+
+    return np.frombuffer(base.ale.cloneState(include_rng=True).serialize(), dtype=np.uint8)
+
+
+def set_ale_state(base, array) -> None:
+    """Restore :func:`ale_state`."""
+    import ale_py
+
+    base.ale.restoreState(ale_py.ALEState(array.tobytes()))

@@ -35,16 +35,18 @@ when the curves were made); here they are float64.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from necsa.experiments.methods.base import BufferMemoryMethod
+from necsa.experiments.settings import Settings
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
 
-__all__ = ["EMAC_TASKS", "EmacHooks", "EmacMethod", "emac_buffer_class", "emac_defaults", "memory_returns"]
+__all__ = ["EMAC_TASKS", "EmacHooks", "EmacMethod", "EmacSettings", "emac_buffer_class", "memory_returns"]
 
 MC_GAMMA = 0.99  # their returns' discount, fixed in their buffer (not --gamma)
 MC_HORIZON = 1000  # the most terms a return sums (their max episode length)
@@ -60,14 +62,35 @@ EMAC_TASKS: dict[str, tuple[float, int, float, int]] = {
 EMAC_DEFAULT = (0.1, 2, 0.0, 1000)
 
 
-def emac_defaults(env: str, algo: str) -> dict[str, Any]:
-    """The authors' settings for a task (registry ``defaults``): memory settings, start steps and,
-    on their DDPG base, its optimiser (lr 1e-3); the TD3 port keeps TD3's lr."""
-    alpha, k, beta, starts = EMAC_TASKS.get(env.split("/")[-1].split("-")[0], EMAC_DEFAULT)
-    out: dict[str, Any] = dict(emac_alpha=alpha, emac_k=k, emac_beta=beta, learning_starts=starts, batch_size=256)
-    if algo == "ddpg":
-        out["learning_rate"] = 1e-3  # PyTorch's Adam default: their EMAC passes no lr
-    return out
+@dataclass
+class EmacSettings(Settings):
+    """EMAC's settings (Kuznetsov & Filchenkov 2021); a field left at ``None`` is the authors' value for
+    the task (their ``scripts/<Task>/train_EMAC.sh``), which also sets their start steps and, on their
+    DDPG, its optimiser (lr 1e-3; the TD3 port keeps TD3's lr)."""
+
+    emac_alpha: float | None = None
+    """EMAC: weight of the memory term in the critic loss (the authors' per task; 0.1)"""
+    emac_k: int | None = None
+    """EMAC: nearest neighbours a lookup averages (2; Swimmer 1)"""
+    emac_beta: float | None = None
+    """EMAC: prioritised replay's exponent, 0: uniform (Hopper 0.1, Walker2d 0.5; else 0)"""
+    emac_key_dim: int = 4
+    """EMAC: dimensions of the random projection of [s; a] (4)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        alpha, k, beta, starts = EMAC_TASKS.get(env.split("/")[-1].split("-")[0], EMAC_DEFAULT)
+        out: dict[str, Any] = dict(emac_alpha=alpha, emac_k=k, emac_beta=beta, learning_starts=starts, batch_size=256)
+        if algo == "ddpg":
+            out["learning_rate"] = 1e-3  # PyTorch's Adam default: their EMAC passes no lr
+        return out
+
+    def check(self, config: Any) -> None:
+        if self.emac_alpha is not None and not 0 <= self.emac_alpha <= 1:
+            raise ValueError(f"--emac-alpha must be in [0, 1], got {self.emac_alpha}")
+        if self.emac_beta is not None and not self.emac_beta >= 0:
+            raise ValueError(f"--emac-beta must be >= 0, got {self.emac_beta}")
+        if (self.emac_k is not None and self.emac_k < 1) or self.emac_key_dim < 1:
+            raise ValueError(f"--emac-k and --emac-key-dim must be >= 1, got {self.emac_k}, {self.emac_key_dim}")
 
 
 def memory_returns(rewards: np.ndarray, gamma: float = MC_GAMMA, horizon: int = MC_HORIZON) -> np.ndarray:
@@ -213,21 +236,15 @@ class EmacMethod(BufferMemoryMethod):
 
     def __init__(self, config: TrainConfig, env: Any = None) -> None:
         super().__init__(config, env)
-        if not 0 <= config.emac_alpha <= 1:
-            raise ValueError(f"--emac-alpha must be in [0, 1], got {config.emac_alpha}")
-        if not config.emac_beta >= 0:
-            raise ValueError(f"--emac-beta must be >= 0, got {config.emac_beta}")
-        if config.emac_k < 1 or config.emac_key_dim < 1:
-            raise ValueError(f"--emac-k and --emac-key-dim must be >= 1, got {config.emac_k}, {config.emac_key_dim}")
+        s = config.method_settings
         dim = int(np.prod(env.observation_space.shape)) + int(np.prod(env.action_space.shape))
-        self.projection = np.random.default_rng(config.seed).standard_normal((dim, config.emac_key_dim))
-        self.hooks = EmacHooks(config.emac_alpha, config.emac_k)
+        self.projection = np.random.default_rng(config.seed).standard_normal((dim, s.emac_key_dim))
+        self.hooks = EmacHooks(s.emac_alpha, s.emac_k)
 
     def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
         c = self.config
-        return emac_buffer_class(), dict(
-            projection=self.projection, beta=c.emac_beta, prioritize_after=c.learning_starts
-        )
+        return emac_buffer_class(), dict(projection=self.projection, beta=c.method_settings.emac_beta,
+                                         prioritize_after=c.backbone_settings.learning_starts)  # fmt: skip
 
     def learner_hooks(self) -> EmacHooks:
         return self.hooks

@@ -35,11 +35,14 @@ timeouts give the same here (``--timeout-terminal`` would treat cuts as terminal
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING, Any, ClassVar
+import typing
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
 from necsa.experiments.methods.base import BufferMemoryMethod
+from necsa.experiments.settings import Settings
 
 if TYPE_CHECKING:
     from necsa.experiments.config import TrainConfig
@@ -51,11 +54,12 @@ __all__ = [
     "episode_targets",
     "gem_buffer_class",
     "gem_critic_loss",
-    "gem_defaults",
+    "GemSettings",
     "gem_learner_class",
 ]
 
-PAIRINGS = ("broadcast", "paired")
+Pairing = Literal["broadcast", "paired"]
+PAIRINGS: tuple[str, ...] = typing.get_args(Pairing)
 MAX_HORIZON = 1000  # their max_step
 ALPHA = 0.5  # the asymmetric loss's alpha (their train.py at HEAD)
 REFRESH_CHUNK = 16_384  # states per draw of a refresh's target-smoothing noise (one randn per chunk)
@@ -64,10 +68,24 @@ REFRESH_CHUNK = 16_384  # states per draw of a refresh's target-smoothing noise 
 FORWARD_BLOCK = 1024
 
 
-def gem_defaults(env: str, algo: str) -> dict[str, Any]:
-    """Their run script's settings (``run/train.py``), for every task."""
-    return dict(learning_starts=25_000, batch_size=128, learning_rate=3e-4, buffer_size=100_000, train_freq=100,
-                gradient_steps=200, hidden_sizes=(400, 300), tau=0.005, gem_pairing="broadcast")  # fmt: skip
+@dataclass
+class GemSettings(Settings):
+    """GEM's settings (Hu et al. 2021); its backbone settings default to their run script's
+    (``run/train.py``) on every task: 25k start steps, batch 128, lr 3e-4, a 100k buffer, 200 gradient
+    steps every 100 env steps, networks of 400 and 300 units."""
+
+    gem_pairing: Pairing = "broadcast"
+    """GEM's critic targets: broadcast (their code: every critic on R_A and R_B, default) or paired (critics
+    1-2 on R_A, 3-4 on R_B)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        return dict(learning_starts=25_000, batch_size=128, learning_rate=3e-4, buffer_size=100_000, train_freq=100,
+                    gradient_steps=200, hidden_sizes=(400, 300), tau=0.005)  # fmt: skip
+
+    def check(self, config: Any) -> None:
+        sizes = config.backbone_settings.hidden_sizes
+        if sizes is not None and len(sizes) != 2:
+            raise ValueError(f"GEM's networks have two hidden layers: give two --hidden-sizes, got {sizes}")
 
 
 def episode_targets(
@@ -353,20 +371,16 @@ class GemMethod(BufferMemoryMethod):
 
     def __init__(self, config: TrainConfig, env: Any = None) -> None:
         super().__init__(config, env)
-        if config.gem_pairing not in PAIRINGS:
-            raise ValueError(f"--gem-pairing must be one of {', '.join(PAIRINGS)}, got {config.gem_pairing!r}")
-        if len(config.hidden_sizes) != 2:
-            raise ValueError(
-                f"GEM's networks have two hidden layers: give two --hidden-sizes, got {config.hidden_sizes}"
-            )
 
     def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
-        return gem_buffer_class(), dict(gamma=self.config.gamma)
+        return gem_buffer_class(), dict(gamma=self.config.backbone_settings.gamma)
 
     def sb3_learner(self) -> tuple[type, dict[str, Any]]:
         learner, policy = gem_learner_class()
-        return learner, dict(policy=policy, policy_kwargs=dict(net_arch=list(self.config.hidden_sizes), n_critics=4))
+        return learner, dict(
+            policy=policy, policy_kwargs=dict(net_arch=list(self.config.backbone_settings.hidden_sizes), n_critics=4)
+        )
 
     def attach(self, model: Any) -> None:
         super().attach(model)
-        model.pairing = self.config.gem_pairing
+        model.pairing = self.config.method_settings.gem_pairing

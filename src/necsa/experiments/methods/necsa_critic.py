@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -41,25 +42,45 @@ import numpy as np
 
 from necsa.experiments.methods.base import Method
 from necsa.experiments.methods.emac import EMAC_DEFAULT, EMAC_TASKS, MC_GAMMA, MC_HORIZON, memory_returns
+from necsa.experiments.methods.necsa import AbstractionSettings
 from necsa.io import atomic_write, read_text
 
 if TYPE_CHECKING:
     from necsa import Necsa
     from necsa.experiments.config import TrainConfig
 
-__all__ = ["PatternCriticHooks", "NecsaCriticMethod", "PatternReturns", "necsa_critic_defaults", "pattern_buffer_class"]
+__all__ = ["PatternCriticHooks", "NecsaCriticMethod", "PatternReturns", "NecsaCriticSettings", "pattern_buffer_class"]
 
 STATS_BIN = 10_000  # env steps per bin of summary.json's critic_memory
 STATS_FILE = "critic_memory.json"
 
 
-def necsa_critic_defaults(env: str, algo: str) -> dict[str, Any]:
-    """EMAC's alpha for the task; on DDPG, EMAC's backbone settings too (registry ``defaults``)."""
-    alpha, _k, _beta, starts = EMAC_TASKS.get(env.split("/")[-1].split("-")[0], EMAC_DEFAULT)
-    out: dict[str, Any] = {"critic_alpha": alpha}
-    if algo == "ddpg":
-        out.update(learning_rate=1e-3, learning_starts=starts, batch_size=256)
-    return out
+@dataclass
+class NecsaCriticSettings(AbstractionSettings):
+    """necsa-critic's settings: NECSA's abstraction (its keys), fixed for the whole run, and the weight
+    of the memory's term; on DDPG the backbone settings default to EMAC's for the task."""
+
+    critic_alpha: float | None = None
+    """necsa-critic: weight of the pattern memory's term in the critic loss (EMAC's per task: Hopper 0.05,
+    Walker2d 0.1; else 0.1)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        alpha, _k, _beta, starts = EMAC_TASKS.get(env.split("/")[-1].split("-")[0], EMAC_DEFAULT)
+        out: dict[str, Any] = dict(super().defaults(env, algo, steps), critic_alpha=alpha)
+        if algo == "ddpg":
+            out.update(learning_rate=1e-3, learning_starts=starts, batch_size=256)
+        return out
+
+    def check(self, config: Any) -> None:
+        super().check(config)
+        if self.projection_dim == "auto":
+            raise ValueError("--method necsa-critic keeps its keys for the whole run: give a fixed --projection-dim "
+                             "or none, not auto (its cells change once it has calibrated)")  # fmt: skip
+        if self.mode is not None and self.mode not in ("state_action", "state"):
+            raise ValueError(f"--method necsa-critic keys state vectors: use --mode state_action or state, "
+                             f"not {self.mode}")  # fmt: skip
+        if self.critic_alpha is not None and not 0 <= self.critic_alpha <= 1:
+            raise ValueError(f"--critic-alpha must be in [0, 1], got {self.critic_alpha}")
 
 
 class PatternReturns:
@@ -296,23 +317,15 @@ class NecsaCriticMethod(Method):
         super().__init__(config, env)
         if env is None:
             raise ValueError("--method necsa-critic needs a state-vector task (MuJoCo)")
-        if config.projection_dim == "auto":
-            raise ValueError("--method necsa-critic keeps its keys for the whole run: give a fixed --projection-dim "
-                             "or none, not auto (its cells change once it has calibrated)")  # fmt: skip
-        if config.mode not in ("state_action", "state"):
-            raise ValueError(f"--method necsa-critic keys state vectors: use --mode state_action or state, "
-                             f"not {config.mode}")  # fmt: skip
-        if not 0 <= config.critic_alpha <= 1:
-            raise ValueError(f"--critic-alpha must be in [0, 1], got {config.critic_alpha}")
         self.core = build_core(config, env)
-        self.hooks = PatternCriticHooks(config.critic_alpha)
+        self.hooks = PatternCriticHooks(config.method_settings.critic_alpha)
         self.buffer: Any = None
 
     def record(self) -> dict[str, Any]:
         return {"necsa_core": self.core.config.to_dict()}  # the key's settings (its scoring is unused)
 
     def sb3_buffer(self) -> tuple[type | None, dict[str, Any]]:
-        return pattern_buffer_class(), dict(necsa=self.core, mode=self.config.mode)
+        return pattern_buffer_class(), dict(necsa=self.core, mode=self.config.method_settings.mode)
 
     def learner_hooks(self) -> PatternCriticHooks:
         return self.hooks

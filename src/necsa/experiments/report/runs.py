@@ -26,7 +26,6 @@ from necsa.io import read_text
 
 __all__ = [
     "NOT_METHOD",
-    "foreign_settings",
     "Run",
     "DIAGNOSTICS",
     "episode_diagnostics",
@@ -48,12 +47,6 @@ __all__ = [
 # settings that do not change what is learned (the evaluation cadence and size, where and how a run
 # runs): runs that differ only in these are the same method
 NOT_METHOD = {"env", "seed", "out", "quiet", "threads", "device", "checkpoint_every", "eval_episodes", "eval_every"}
-
-
-def foreign_settings(method: str) -> set[str]:
-    """The settings that other methods own and a run of ``method`` does not read (registry ``settings``)."""
-    own = set(registry.method(method).settings)
-    return {k for m in registry.METHODS.values() for k in m.settings} - own
 
 
 @dataclass
@@ -173,13 +166,10 @@ def _parse_row(line: str, header: list[str]) -> dict[str, float] | None:
 
 def _recorded_config(run_dir: Path) -> dict[str, Any]:
     """A run's settings as this version resolves them: runs recorded before a setting existed get its default."""
-    import dataclasses
-
     from necsa.experiments.config import load_config
 
-    config = dataclasses.asdict(load_config(run_dir))  # checks the file, naming it when it is damaged
+    config = json.loads(json.dumps(load_config(run_dir).flat()))  # checks the file, naming it when it is damaged
     raw = json.loads(read_text(run_dir / "config.json"))
-    config["hidden_sizes"] = list(config["hidden_sizes"])
     config["necsa_core"], config["versions"] = raw.get("necsa_core"), raw.get("versions")
     return config
 
@@ -266,9 +256,9 @@ def load_runs(
 
 def run_identity(config: dict[str, Any]) -> str:
     """What makes a run itself: its task, seed, method and every setting that changes what is
-    learned (other methods' settings aside), as canonical JSON. Where it ran, how often it was
+    learned (the settings its method and backbone read), as canonical JSON. Where it ran, how often it was
     evaluated or checkpointed and its library versions are not part of it."""
-    ignored = (NOT_METHOD - {"env", "seed"}) | {"necsa_core", "versions"} | foreign_settings(config["method"])
+    ignored = (NOT_METHOD - {"env", "seed"}) | {"necsa_core", "versions"}
     return json.dumps({k: v for k, v in config.items() if k not in ignored}, sort_keys=True)
 
 
@@ -322,26 +312,18 @@ def method_labels(runs: list[Run]) -> None:
     A setting that varies among the runs of a kind is shown where it differs from ``necsa train``'s
     default, or on every run when none of them has the default: ``NECSA-TD3 (order=1)``.
     """
-    import dataclasses
-
     from necsa.experiments.config import TrainConfig
 
     def defaults(r: Run) -> dict[str, str]:  # what `necsa train` would use for this task and backbone
         c = r.config
-        d = dataclasses.asdict(TrainConfig(env=r.env, algo=c["algo"], method=c["method"], steps=c["steps"]).resolved())
-        d["hidden_sizes"] = list(d["hidden_sizes"])
-        return {k: json.dumps(v) for k, v in d.items()}
+        d = TrainConfig.make(env=r.env, algo=c["algo"], method=c["method"], steps=c["steps"]).flat()
+        return {k: json.dumps(v) for k, v in json.loads(json.dumps(d)).items()}
 
     kinds: dict[str, list[Run]] = defaultdict(list)
     for r in runs:
         kinds[kind_of(r.config)].append(r)
     for kind, group in kinds.items():
-        keys = sorted(
-            {k for r in group for k in r.config}
-            - NOT_METHOD
-            - {"necsa_core", "versions", "method", "algo"}
-            - foreign_settings(group[0].config["method"])
-        )
+        keys = sorted({k for r in group for k in r.config} - NOT_METHOD - {"necsa_core", "versions", "method", "algo"})
         varying = [k for k in keys if len({json.dumps(r.config.get(k)) for r in group}) > 1]
         at_default = {k: any(json.dumps(r.config.get(k)) == defaults(r).get(k) for r in group) for k in varying}
         for r in group:
