@@ -5,6 +5,7 @@
     python benchmarks/episodic.py --report-only           # the report from the committed records
     python benchmarks/episodic.py --cost                  # cost per env step against TD3, side by side
     python benchmarks/episodic.py --cost NECSA-critic-DDPG EMAC-DDPG   # of those methods (and TD3) only
+    python benchmarks/episodic.py --cost CrossQ CrossQ-256             # the CrossQ backbone against TD3
 
 Arms, each an ordinary ``necsa sweep`` into ``--out`` (default ``benchmarks/results/runs/episodic``,
 whose records are committed), on Hopper-v5 and Walker2d-v5, 100k steps, evaluated every 5000 steps
@@ -305,7 +306,9 @@ def plot_check(groups: dict, path: Path) -> None:
     plt.close(fig)
 
 
-COST_METHODS = ("TD3", "DDPG", "EMAC-DDPG", "GEM-TD3", "NECSA-critic-DDPG")
+COST_METHODS = ("TD3", "DDPG", "EMAC-DDPG", "GEM-TD3", "NECSA-critic-DDPG", "CrossQ", "CrossQ-256")
+# CrossQ's critic widths: sb3-contrib's default, and TD3's
+CROSSQ_CRITICS = {"CrossQ": [1024, 1024], "CrossQ-256": [256, 256]}
 
 
 def _gem_flops_per_state(obs_dim: int, act_dim: int, h0: int = 400, h1: int = 300) -> int:
@@ -330,12 +333,13 @@ def _sgemm_rate(m: int = 1024, k: int = 403, n: int = 300, reps: int = 200) -> f
 
 
 def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, names=COST_METHODS) -> int:
-    """Seconds per env step of TD3, DDPG, EMAC-DDPG, GEM-TD3 and NECSA-critic-DDPG (``names``; TD3
-    always) on Hopper, with the buffer (the methods' memories) holding ``sizes`` transitions, measured
-    in one process, the learners interleaved (so a ratio is side by side): one gradient step per env
-    step for TD3, DDPG, EMAC and NECSA-critic; for GEM one refresh of every stored episode and 200
-    gradient steps per 100 env steps. Also the cost of writing a 1000-step episode into EMAC's memory
-    (keys, tree, priorities) and NECSA-critic's (pattern keys, the memory's merge), and GEM's refresh.
+    """Seconds per env step of TD3, DDPG, EMAC-DDPG, GEM-TD3, NECSA-critic-DDPG and CrossQ (critics of
+    1024 and of 256 units; ``names``; TD3 always) on Hopper, with the buffer (the methods' memories)
+    holding ``sizes`` transitions, measured in one process, the learners interleaved (so a ratio is
+    side by side): one gradient step per env step for TD3, DDPG, EMAC, NECSA-critic and CrossQ; for
+    GEM one refresh of every stored episode and 200 gradient steps per 100 env steps. Also the cost of
+    writing a 1000-step episode into EMAC's memory (keys, tree, priorities) and NECSA-critic's
+    (pattern keys, the memory's merge), and GEM's refresh.
     Written to ``cost.json``, or ``cost_<names>.json`` for a subset.
     """
     import gymnasium as gym
@@ -376,6 +380,11 @@ def write_cost(report: Path, sizes=(10_000, 50_000, 100_000), steps: int = 300, 
                 model = learner(extra["policy"], env, replay_buffer_class=cls, replay_buffer_kwargs=bkw,
                                 policy_kwargs=extra["policy_kwargs"], batch_size=128, **kw)  # fmt: skip
                 method.attach(model)
+            elif name in CROSSQ_CRITICS:  # sb3-contrib's CrossQ (--algo crossq): actor 256 256
+                from sb3_contrib import CrossQ
+
+                arch = dict(net_arch=dict(pi=[256, 256], qf=CROSSQ_CRITICS[name]))
+                model = CrossQ("MlpPolicy", env, batch_size=256, learning_rate=1e-3, policy_kwargs=arch, **kw)
             else:
                 model = (HookedTD3 if name == "TD3" else HookedDDPG)("MlpPolicy", env, batch_size=256,
                                                                      policy_kwargs=arch, **kw)  # fmt: skip

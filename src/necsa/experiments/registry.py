@@ -87,6 +87,7 @@ BACKBONES: dict[str, BackboneEntry] = {
                       _BACKBONES + "rainbow:RainbowSettings"),
         BackboneEntry("drqv2", "DrQ-v2", _BACKBONES + "drqv2:DrQv2Backbone", "DMControl",
                       _BACKBONES + "drqv2_tasks:DrQv2Settings"),
+        BackboneEntry("crossq", "CrossQ", _SB3 + "sb3:SB3Backbone", "vector", _SB3 + "sb3:CrossQSettings"),
     )
 }  # fmt: skip
 

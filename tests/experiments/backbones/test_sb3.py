@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import pytest
 import torch
@@ -126,3 +128,42 @@ def test_dqn_acts_on_the_methods_values_and_is_sb3s_without_a_hook():
     assert seen[0][1] == 4 and len(seen) > 100  # greedy steps of training too; the extractor's output (obs)
     assert steered.q_net_target.act_hook is None
 
+
+# ----------------------------------------------------------------------------------------- CrossQ (sb3-contrib)
+def test_crossq_resumes_after_sigkill_exactly(tmp_path):
+    """CrossQ is a backbone by its builder and its registry row: its checkpoint holds what it declares
+    (the entropy coefficient and its optimizer, the batch renormalisation statistics in the policy),
+    so a run killed after a checkpoint and resumed ends with the same policy and logs."""
+    pytest.importorskip("sb3_contrib")
+    from necsa.cli import main
+    from necsa.experiments.config import TrainConfig
+    from necsa.experiments.train import train
+    from tests.experiments.test_train import kill_after_first_checkpoint, same_policy
+
+    settings = dict(env="InvertedPendulum-v5", algo="crossq", method="necsa", steps=1200, learning_starts=400,
+                    eval_every=600, eval_episodes=2, checkpoint_every=500, batch_size=32)  # fmt: skip
+    small = ["--hidden-sizes", "32", "32", "--critic-sizes", "64", "64"]
+    whole = train(TrainConfig.make(**settings, hidden_sizes=(32, 32), critic_sizes=(64, 64), quiet=True,
+                                   out=str(tmp_path / "whole")))  # fmt: skip
+    record = json.loads((whole / "config.json").read_text())
+    assert (
+        record["settings"]["crossq"]["critic_sizes"] == [64, 64] and record["settings"]["crossq"]["policy_delay"] == 3
+    )
+    killed = tmp_path / "killed"
+    argv = ["train", "--out", str(killed), "--quiet", *small] + [
+        f"--{k.replace('_', '-')}={v}" for k, v in settings.items()
+    ]
+    kill_after_first_checkpoint(argv, killed)
+    assert main(["train", "--resume", str(killed), "--quiet"]) == 0
+    assert same_policy(whole / "policy.pt", killed / "policy.pt")
+    for name in ("eval.csv", "episodes.csv"):
+        assert (whole / name).read_text() == (killed / name).read_text()
+
+
+def test_crossq_refuses_what_it_does_not_read():
+    from necsa.experiments.config import TrainConfig
+
+    with pytest.raises(ValueError, match="--tau is read by --algo td3, --algo ddpg, --algo drqv2, not by this run"):
+        TrainConfig.make(env="Hopper-v5", algo="crossq", tau=0.01)
+    with pytest.raises(ValueError, match="--method emac runs on ddpg or td3, not --algo crossq"):
+        TrainConfig.make(env="Hopper-v5", algo="crossq", method="emac")

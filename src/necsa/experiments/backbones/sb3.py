@@ -1,4 +1,4 @@
-"""The Stable-Baselines3 backbone: TD3 and DDPG on MuJoCo, DQN on Atari, with NECSA's replay buffer.
+"""The Stable-Baselines3 backbone: TD3, DDPG and CrossQ (sb3-contrib) on MuJoCo, DQN on Atari, with NECSA's buffers.
 
 Read top to bottom: the model (SB3's algorithm, TD3 and DDPG with the learner hooks of
 ``learners.py``; the method's replay buffer, hooks and attachments: NECSA's ``NecsaReplayBuffer``,
@@ -51,7 +51,7 @@ if TYPE_CHECKING:
     from necsa.experiments.methods.base import Method
     from necsa.experiments.run import Run
 
-__all__ = ["ActorCriticSettings", "DQNSettings", "SB3Backbone"]
+__all__ = ["ActorCriticSettings", "CrossQSettings", "DQNSettings", "SB3Backbone"]
 
 
 @dataclass
@@ -101,6 +101,32 @@ class DQNSettings(ReplaySettings):
 
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+@dataclass
+class CrossQSettings(ReplaySettings):
+    """sb3-contrib's CrossQ (Bhatt et al. 2024; extra ``[crossq]``) on state vectors: no target networks,
+    batch renormalisation in both networks, a SAC actor with its entropy tuned. sb3-contrib's
+    defaults (lr 1e-3, actor 256 256, critic 1024 1024, policy delay 3) with this harness's protocol
+    (10k random start steps, batch 256, buffer 1M, as TD3's)."""
+
+    gradient_steps: int | None = None
+    """gradient steps per update (1; GEM 200 every 100 env steps)"""
+    hidden_sizes: tuple[int, ...] | None = None
+    """MLP layer sizes (default 256 256; GEM 400 300); CrossQ: the actor's"""
+    critic_sizes: tuple[int, ...] | None = None
+    """CrossQ: the critics' layer sizes (sb3-contrib's 1024 1024; its paper's 2048 2048)"""
+    policy_delay: int | None = None
+    """CrossQ: critic updates per actor update (3)"""
+
+    def defaults(self, env: str, algo: str, steps: int) -> dict[str, Any]:
+        return dict(learning_rate=1e-3, batch_size=256, buffer_size=1_000_000, learning_starts=10_000, train_freq=1,
+                    gradient_steps=1, hidden_sizes=(256, 256), critic_sizes=(1024, 1024), policy_delay=3)  # fmt: skip
+
+    def check(self, config: TrainConfig) -> None:
+        super().check(config)
+        if self.policy_delay is not None and self.policy_delay < 1:
+            raise ValueError(f"--policy-delay must be >= 1, got {self.policy_delay}")
 
 
 def _build_model(config: TrainConfig, env, method: Method, run_dir: Path):
@@ -193,8 +219,21 @@ def _build_ddpg(config: TrainConfig, env, method: Method, kwargs: dict[str, Any]
     return HookedDDPG("MlpPolicy", env, hooks=method.learner_hooks(), **_actor_critic_kwargs(config, env, kwargs))
 
 
+def _build_crossq(config: TrainConfig, env, method: Method, kwargs: dict[str, Any]):
+    """sb3-contrib's CrossQ with its own exploration (a stochastic actor: no action noise)."""
+    try:
+        from sb3_contrib import CrossQ
+    except ImportError:
+        raise ValueError("--algo crossq needs sb3-contrib: pip install 'necsa[crossq]'") from None
+    if method.learner_hooks() is not None:
+        raise ValueError(f"--method {config.method} changes a TD3/DDPG critic: it does not run on --algo crossq")
+    s = config.backbone_settings
+    arch = dict(pi=list(s.hidden_sizes), qf=list(s.critic_sizes))
+    return CrossQ("MlpPolicy", env, policy_delay=s.policy_delay, policy_kwargs=dict(net_arch=arch), **kwargs)
+
+
 # --algo -> the builder of its SB3 algorithm: (config, env, method, common SB3 kwargs) -> model
-BUILDERS = {"dqn": _build_dqn, "td3": _build_td3, "ddpg": _build_ddpg}
+BUILDERS = {"dqn": _build_dqn, "td3": _build_td3, "ddpg": _build_ddpg, "crossq": _build_crossq}
 
 
 def _resumed_logger(tb_dir: Path, name: str, step: int):
@@ -278,7 +317,7 @@ def _restore_buffer(buffer, arrays: dict[str, np.ndarray], pos: int, full: bool)
 
 
 class SB3Backbone:
-    """TD3, DDPG or DQN from Stable-Baselines3 (see the module docstring)."""
+    """TD3, DDPG or DQN from Stable-Baselines3, CrossQ from sb3-contrib (see the module docstring)."""
 
     unit: ClassVar[str] = "step"
 
