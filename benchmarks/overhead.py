@@ -5,6 +5,7 @@
     python benchmarks/overhead.py --algo dqn --out benchmarks/results/overhead_dqn.json      # ALE/Breakout-v5
     python benchmarks/overhead.py --algo rainbow --out benchmarks/results/overhead_rainbow.json
     python benchmarks/overhead.py --algo drqv2 --out benchmarks/results/overhead_drqv2.json  # cartpole-balance
+    python benchmarks/overhead.py --algo dqn --method eva --out benchmarks/results/overhead_eva.json  # EVA-DQN / DQN
 
 ``--repeats`` pairs of runs per revision mode (default 3), each pair in two processes at once (one
 torch thread each, same seed, same steps, the backbone's default random start steps; ``--sequential``:
@@ -32,14 +33,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from necsa.experiments.registry import BACKBONES
+from necsa.experiments.registry import BACKBONES, display_name
 from necsa.io import atomic_write
 
 DEFAULT_ENV = {"td3": "Hopper-v5", "ddpg": "Hopper-v5", "dqn": "ALE/Breakout-v5", "rainbow": "ALE/Breakout-v5",
                "drqv2": "dm_control/cartpole-balance-v0"}  # fmt: skip
 
 
-def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False, sequential=False):
+def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False, sequential=False, method="necsa"):
     cmd = [sys.executable, "-m", "necsa.cli", "train", "--env", env, "--algo", algo, "--seed", str(seed),
            "--steps", str(steps), "--eval-every", str(steps), "--eval-episodes", "1", "--quiet",
            "--checkpoint-every", "0"]  # fmt: skip
@@ -47,7 +48,10 @@ def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False, sequentia
         cmd += ["--device", "cpu"]
     runs = {
         "baseline": cmd + ["--no-necsa", "--out", str(tmp / f"base-{revision}" / "x")],
-        "necsa": cmd + ["--revision", revision, "--out", str(tmp / f"necsa-{revision}" / "x")],
+        "necsa": cmd
+        + ["--method", method]
+        + (["--revision", revision] if method == "necsa" else [])
+        + ["--out", str(tmp / f"necsa-{revision}" / "x")],
     }
     order = ["necsa", "baseline"] if necsa_first else ["baseline", "necsa"]
     t0 = time.perf_counter()
@@ -78,10 +82,10 @@ def run_pair(env, algo, steps, seed, revision, tmp, necsa_first=False, sequentia
     return out
 
 
-def repeated(env, algo, steps, seed, revision, tmp, repeats: int, sequential: bool = False) -> dict:
+def repeated(env, algo, steps, seed, revision, tmp, repeats: int, sequential: bool = False, method="necsa") -> dict:
     """``repeats`` pairs, the first-started process alternating; the median ratio and its range."""
-    pairs = [run_pair(env, algo, steps, seed, revision, tmp, necsa_first=i % 2 == 1, sequential=sequential)
-             for i in range(repeats)]  # fmt: skip
+    pairs = [run_pair(env, algo, steps, seed, revision, tmp, necsa_first=i % 2 == 1, sequential=sequential,
+                      method=method) for i in range(repeats)]  # fmt: skip
     ratios = sorted(p["ratio"] for p in pairs)
     return {
         "pairs": pairs,
@@ -106,6 +110,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="pairs per revision mode (the median ratio is reported)")
     ap.add_argument("--revisions", nargs="+", choices=["episode", "sample"], help="default: both (td3, ddpg), episode")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/overhead.json"))
+    ap.add_argument("--method", default="necsa", help="the method timed against the plain backbone (default necsa; "
+                    "eva on dqn); the result's 'necsa' fields are this method's")  # fmt: skip
     ap.add_argument("--sequential", action="store_true",
                     help="run each pair's two runs one after the other (each alone), not side by side")  # fmt: skip
     args = ap.parse_args()
@@ -124,20 +130,22 @@ def main() -> None:
             "steps": args.steps,
             "repeats": args.repeats,
             "sequential": args.sequential,
+            "method": args.method,
             "unit": "frames" if args.algo == "drqv2" else "steps",
         }
         for mode in args.revisions:
             result[mode] = repeated(args.env, args.algo, args.steps, args.seed, mode, tmp, args.repeats,
-                                    args.sequential)  # fmt: skip
+                                    args.sequential, args.method)  # fmt: skip
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(args.out, json.dumps(result, indent=2))
     name, unit = BACKBONES[args.algo].display, result["unit"]
+    label = display_name(args.method, args.algo)
     for mode in args.revisions:
         r = result[mode]
         print(
-            f"revision {mode}: NECSA-{name} {r['necsa']:.1f} s ({r['necsa_steps_per_second']:.1f} {unit}/s), "
+            f"revision {mode}: {label} {r['necsa']:.1f} s ({r['necsa_steps_per_second']:.1f} {unit}/s), "
             f"{name} {r['baseline']:.1f} s ({r['baseline_steps_per_second']:.1f} {unit}/s) (medians); ratio median "
             f"{r['ratio_median']:.3f}, range {r['ratio_min']:.3f}-{r['ratio_max']:.3f} over {args.repeats} pairs; "
             f"episodes {r['necsa_episodes']:g} / {r['baseline_episodes']:g}"

@@ -69,8 +69,8 @@ class TrainConfig:
     rainbow on Atari, drqv2 on DMControl pixels"""
     method: str = "necsa"
     """a method of the registry (the choices): necsa (default), emac (EMAC, Kuznetsov & Filchenkov 2021), gem
-    (GEM, Hu et al. 2021), necsa-critic (NECSA's pattern memory as a critic target, EMAC's way) or none (the
-    plain backbone)"""
+    (GEM, Hu et al. 2021), eva (EVA, Hansen et al. 2018, on dqn), necsa-critic (NECSA's pattern memory as a
+    critic target, EMAC's way) or none (the plain backbone)"""
     seed: int = 0
     """the run's seed (envs, networks, NECSA's projection)"""
     steps: int = 100_000

@@ -101,6 +101,8 @@ METHODS: dict[str, MethodEntry] = {
         MethodEntry("emac", "EMAC", _METHODS + "emac:EmacMethod", ("ddpg", "td3"),
                     settings=_METHODS + "emac:EmacSettings", default_algo="ddpg", ported=("td3",)),
         MethodEntry("gem", "GEM", _METHODS + "gem:GemMethod", ("td3",), settings=_METHODS + "gem:GemSettings"),
+        MethodEntry("eva", "EVA", _METHODS + "eva:EvaMethod", ("dqn",), settings=_METHODS + "eva:EvaSettings",
+                    default_algo="dqn"),
         MethodEntry("necsa-critic", "NECSA-critic", _METHODS + "necsa_critic:NecsaCriticMethod", ("ddpg", "td3"),
                     settings=_METHODS + "necsa_critic:NecsaCriticSettings", default_algo="ddpg"),
     )
