@@ -217,23 +217,14 @@ _METAVARS = {"projection_dim": "D|auto", "score_range": "LO,HI|seen"}
 
 
 def config_flags() -> dict[str, tuple[type, tuple, str]]:
-    """Every setting a run takes, by flat name: the owning class, its annotation's types and its help
-    (the run's own settings first, then each backbone's and each method's in registry order; a
-    setting several owners declare is one flag, with the first owner's help)."""
-    from necsa.experiments import registry
-    from necsa.experiments.config import OWN, TrainConfig
+    """Every setting a run takes, by flat name (:func:`~necsa.experiments.config.setting_fields`):
+    the class that declares it, its annotation's types and its help (a setting several owners
+    declare is one flag, with its first owner's help)."""
+    from necsa.experiments.config import setting_fields
     from necsa.experiments.settings import field_help, field_kinds
 
-    out: dict[str, tuple[type, tuple, str]] = {}
-    classes = [TrainConfig] + [registry.settings_class(e) for e in (*registry.BACKBONES.values(),
-                                                                      *registry.METHODS.values())]  # fmt: skip
-    for cls in classes:
-        helps = field_help(cls)
-        for name, kinds in field_kinds(cls).items():
-            if cls is TrainConfig and name not in OWN:
-                continue
-            out.setdefault(name, (cls, kinds, helps.get(name, "")))
-    return out
+    return {name: (cls, field_kinds(cls)[name], field_help(cls).get(name, ""))
+            for name, (cls, _f) in setting_fields().items()}  # fmt: skip
 
 
 def add_config_flags(parser: argparse.ArgumentParser) -> None:

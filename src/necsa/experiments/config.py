@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -37,7 +38,7 @@ Device = Literal["auto", "cpu", "cuda"]
 
 ALGOS: tuple[str, ...] = tuple(registry.BACKBONES)  # the CLI's choices come from these
 METHOD_NAMES: tuple[str, ...] = tuple(registry.METHODS)
-DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+DEVICES: tuple[str, ...] = typing.get_args(Device)
 # settings that never go into a run's identity (how it is shown, not what it computes)
 BOOKKEEPING = ("out", "quiet", "threads", "device")
 # settings that may change when a run is resumed (they do not change what is computed)
@@ -207,10 +208,21 @@ def _fill(settings: Settings, values: dict[str, Any]) -> Settings:
     return dataclasses.replace(settings, **fill) if fill else settings
 
 
+def setting_fields() -> dict[str, tuple[type, dataclasses.Field]]:
+    """Every flat setting by name, with the class that declares it and its field: the run's own
+    first, then each backbone's and each method's in registry order (a setting several owners
+    declare, such as ``learning_rate``, is its first owner's)."""
+    out = {f.name: (TrainConfig, f) for f in dataclasses.fields(TrainConfig) if f.name in OWN}
+    for entry in (*registry.BACKBONES.values(), *registry.METHODS.values()):
+        cls = registry.settings_class(entry)
+        for f in dataclasses.fields(cls):
+            out.setdefault(f.name, (cls, f))
+    return out
+
+
 def known_settings() -> set[str]:
     """Every flat setting name: the run's own and every owner's."""
-    owners = [*registry.BACKBONES.values(), *registry.METHODS.values()]
-    return set(OWN) | {k for e in owners for k in registry.setting_names(e)}
+    return set(setting_fields())
 
 
 def _from_flat(values: dict[str, Any], strict: bool) -> TrainConfig:

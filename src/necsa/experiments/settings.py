@@ -84,6 +84,7 @@ def field_help(cls: type) -> dict[str, str]:
     return out
 
 
+@functools.cache
 def field_kinds(cls: type) -> dict[str, tuple[Any, ...]]:
     """``{field: the types its annotation allows}`` (a union's members; ``int | None`` -> (int, None))."""
     hints = typing.get_type_hints(cls)

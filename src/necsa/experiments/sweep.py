@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from necsa.experiments import registry
-from necsa.experiments.config import OWN, config_from_record
+from necsa.experiments.config import OWN, config_from_record, setting_fields
 from necsa.experiments.lock import RunBusy, run_lock
 from necsa.experiments.train import (
     BOOKKEEPING,
@@ -90,12 +90,8 @@ def parse_seeds(text: str | Iterable[int]) -> list[int]:
 
 
 def _field_types() -> dict[str, str]:
-    """Every flat setting's annotation, as text: the run's own, then each owner's."""
-    out = {f.name: str(f.type) for f in dataclasses.fields(TrainConfig) if f.name in OWN}
-    for entry in (*registry.BACKBONES.values(), *registry.METHODS.values()):
-        for f in dataclasses.fields(registry.settings_class(entry)):
-            out.setdefault(f.name, str(f.type))
-    return out
+    """Every flat setting's annotation, as text (its first owner's: :func:`setting_fields`)."""
+    return {name: str(f.type) for name, (_cls, f) in setting_fields().items()}
 
 
 def _reads(method: str, algo: str | None) -> set[str]:
